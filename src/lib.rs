@@ -1,0 +1,11 @@
+//! IMLE-VLA: a policy server for pi0.5-style vision-language-action models.
+//!
+//! Layers, dependencies pointing down only:
+//! - [`serve`]: transports (gRPC, HTTP, openpi websocket), validation, batching, metrics;
+//! - [`engine`]: observations in, actions out; ties preprocessing to the model;
+//! - [`preprocess`]: images, prompts, tokenizer, normalisation stats, robot presets;
+//! - [`model`]: pure tensor code (SigLIP, Gemma, the two-expert pi0.5, action heads).
+
+pub mod engine;
+pub mod model;
+pub mod preprocess;
