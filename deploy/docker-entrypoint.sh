@@ -15,6 +15,13 @@ if [[ $# -gt 0 && $1 != serve ]]; then
 fi
 [[ $# -gt 0 ]] && shift
 
+vars=(IMLE_VLA_CHECKPOINT IMLE_VLA_HOST IMLE_VLA_GRPC_PORT IMLE_VLA_HTTP_PORT IMLE_VLA_WS_PORT
+  IMLE_VLA_MAX_BATCH_SIZE IMLE_VLA_MAX_QUEUE_DELAY_US IMLE_VLA_QUEUE_CAPACITY IMLE_VLA_API_KEY)
+# An empty variable means "not configured": unset it, since clap would take "" as the value.
+for var in "${vars[@]}"; do
+  [[ -n ${!var:-} ]] || unset "$var"
+done
+
 help="$("$bin" serve --help 2>/dev/null || true)"
 args=(serve)
 flag() {

@@ -1,0 +1,103 @@
+# The IMLE-VLA policy server with Prometheus and Grafana. From this folder:
+#   docker compose up --build                 # CPU server + monitoring
+#   docker compose --profile gpu up --build   # also the CUDA server (NVIDIA Container Toolkit)
+# Grafana: http://localhost:3000 (dashboard "IMLE-VLA"), Prometheus: http://localhost:9090.
+# Configuration by environment: export the variables below (or put them in deploy/.env).
+
+name: imle-vla
+
+x-server-env: &server-env
+  # Default: the built-in demo model baked into the image. For a real checkpoint, put its
+  # directory under ./checkpoints and set IMLE_VLA_CHECKPOINT=/checkpoints/<dir>.
+  IMLE_VLA_CHECKPOINT: ${IMLE_VLA_CHECKPOINT:-/models/default}
+  IMLE_VLA_HOST: 0.0.0.0
+  IMLE_VLA_GRPC_PORT: "50051"
+  IMLE_VLA_HTTP_PORT: "8080"
+  IMLE_VLA_WS_PORT: "8000"
+  # No value: taken from the shell (or deploy/.env) when set there, else left unset, so the
+  # server's own default applies.
+  IMLE_VLA_MAX_BATCH_SIZE:
+  IMLE_VLA_MAX_QUEUE_DELAY_US:
+  IMLE_VLA_QUEUE_CAPACITY:
+  IMLE_VLA_API_KEY:
+  RUST_LOG: ${RUST_LOG:-info}
+
+services:
+  server:
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+    image: imle-vla:cpu
+    environment: *server-env
+    ports:
+      - "${IMLE_VLA_GRPC_HOST_PORT:-50051}:50051"
+      - "${IMLE_VLA_HTTP_HOST_PORT:-8080}:8080"
+      - "${IMLE_VLA_WS_HOST_PORT:-8000}:8000"
+    volumes:
+      - ${IMLE_VLA_CHECKPOINT_DIR:-./checkpoints}:/checkpoints:ro
+    # Time for the drain on SIGTERM (readiness 503, in-flight requests finish).
+    stop_grace_period: 30s
+    restart: unless-stopped
+
+  # The CUDA server, beside the CPU one on other host ports so both can be compared.
+  server-gpu:
+    profiles: [gpu]
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile.cuda
+      args:
+        CUDA_COMPUTE_CAP: ${CUDA_COMPUTE_CAP:-90}
+    image: imle-vla:cuda
+    environment: *server-env
+    ports:
+      - "${IMLE_VLA_GPU_GRPC_HOST_PORT:-50052}:50051"
+      - "${IMLE_VLA_GPU_HTTP_HOST_PORT:-8081}:8080"
+      - "${IMLE_VLA_GPU_WS_HOST_PORT:-8001}:8000"
+    volumes:
+      - ${IMLE_VLA_CHECKPOINT_DIR:-./checkpoints}:/checkpoints:ro
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: 1
+              capabilities: [gpu]
+    stop_grace_period: 30s
+    restart: unless-stopped
+
+  prometheus:
+    image: prom/prometheus:v3.5.0
+    command:
+      - --config.file=/etc/prometheus/prometheus.yml
+      - --storage.tsdb.path=/prometheus
+      - --storage.tsdb.retention.time=${PROMETHEUS_RETENTION:-15d}
+    volumes:
+      - ./prometheus:/etc/prometheus:ro
+      - prometheus-data:/prometheus
+    ports:
+      - "${PROMETHEUS_HOST_PORT:-9090}:9090"
+    depends_on:
+      - server
+    restart: unless-stopped
+
+  grafana:
+    image: grafana/grafana:12.1.1
+    environment:
+      GF_SECURITY_ADMIN_USER: ${GRAFANA_ADMIN_USER:-admin}
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:-admin}
+      GF_AUTH_ANONYMOUS_ENABLED: "true"
+      GF_AUTH_ANONYMOUS_ORG_ROLE: Viewer
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/imle-vla.json
+    volumes:
+      - ./grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./grafana/dashboards:/etc/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "${GRAFANA_HOST_PORT:-3000}:3000"
+    depends_on:
+      - prometheus
+    restart: unless-stopped
+
+volumes:
+  prometheus-data:
+  grafana-data:
