@@ -46,7 +46,7 @@ VOLUME ["/checkpoints"]
 
 # Ready means loaded, warmed and not draining; the start period covers loading a large checkpoint.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=120s --retries=3 \
-  CMD curl -fsS -o /dev/null "http://127.0.0.1:${IMLE_VLA_HTTP_PORT}/readyz" || exit 1
+  CMD ["/bin/sh", "-c", "curl -fsS -o /dev/null http://127.0.0.1:${IMLE_VLA_HTTP_PORT}/readyz || exit 1"]
 
 ENTRYPOINT ["/usr/local/bin/docker-entrypoint.sh"]
 CMD ["serve"]

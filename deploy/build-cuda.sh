@@ -22,7 +22,7 @@ case "${1:-}" in
   --prepare-only) prepare_only=1 ;;
   "") ;;
   -h | --help)
-    sed -n '2,18p' "$0"
+    sed -n '2,17p' "$0"
     exit 0
     ;;
   *)

@@ -1,0 +1,179 @@
+#!/usr/bin/env bash
+# Validates everything under deploy/ with the real tools, without a Docker engine:
+#   docker compose v2 CLI (`config`), hadolint, shellcheck, promtool (config, rules, rule unit
+#   tests, every dashboard query parsed as PromQL), the dashboard's metric names, kustomize
+#   (kubectl's) + kubernetes-validate (strict, offline schemas), the container entrypoint's tests.
+# Installs what it needs: a venv at deploy/.venv-validate (PyPI, pinned in
+# requirements-validate.txt) and Debian's `prometheus` package for promtool.
+# Exits non-zero if any check fails; every check runs regardless, and a summary line closes.
+set -uo pipefail
+
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+cd "$here" || exit 1
+venv="$here/.venv-validate"
+bin="$venv/bin"
+tmp="$(mktemp -d)"
+trap 'rm -rf "$tmp"' EXIT
+
+log() { printf '[validate] %s\n' "$*"; }
+die() {
+  log "setup failed: $*"
+  exit 1
+}
+
+# ---- tools ------------------------------------------------------------------------------------
+stamp="$venv/.requirements"
+if [[ ! -x "$bin/python" ]]; then
+  python3 -m venv "$venv" || die "python3 -m venv"
+fi
+if ! cmp -s requirements-validate.txt "$stamp"; then
+  log "installing validation tools into $venv"
+  "$bin/pip" install --quiet --disable-pip-version-check -r requirements-validate.txt ||
+    die "pip install -r requirements-validate.txt"
+  cp requirements-validate.txt "$stamp"
+fi
+
+apt_install() {
+  local sudo=()
+  [[ $(id -u) == 0 ]] || sudo=(sudo)
+  log "installing Debian package(s): $*"
+  "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get update -qq &&
+    "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$@" >/dev/null
+}
+command -v promtool >/dev/null || apt_install prometheus || die "apt-get install prometheus (promtool)"
+command -v kubectl >/dev/null || apt_install kubectl || die "kubectl (for kustomize) not installable"
+
+# ---- checks -----------------------------------------------------------------------------------
+passed=0
+failed=0
+failures=()
+check() {
+  local name=$1
+  shift
+  local out rc
+  out="$("$@" 2>&1)"
+  rc=$?
+  if ((rc == 0)); then
+    passed=$((passed + 1))
+    log "PASS $name"
+  else
+    failed=$((failed + 1))
+    failures+=("$name")
+    log "FAIL $name (exit $rc)"
+  fi
+  # Output only for failures, so the log points at what broke.
+  if ((rc != 0)) && [[ -n $out ]]; then printf '    %s\n' "${out//$'\n'/$'\n'    }"; fi
+}
+# A check that must fail: the validators reject a broken copy (so a pass above means something).
+check_rejects() {
+  local name=$1
+  shift
+  check "$name" bash -c '! "$@"' _ "$@"
+}
+
+# Shell scripts and Dockerfiles.
+check "shellcheck deploy/*.sh" "$bin/shellcheck" ./*.sh
+check "hadolint Dockerfile Dockerfile.cuda" "$bin/hadolint" --config .hadolint.yaml Dockerfile Dockerfile.cuda
+check "entrypoint maps IMLE_VLA_* to serve flags" bash test-entrypoint.sh
+
+# Compose: the v2 CLI's own parser and schema, default and gpu profile.
+compose=("$bin/docker-compose" -f docker-compose.yml)
+check "docker compose config" "${compose[@]}" config --quiet
+check "docker compose --profile gpu config" "${compose[@]}" --profile gpu config --quiet
+compose_expect() {
+  "${compose[@]}" --profile gpu config --format json >"$tmp/compose.json" || return 1
+  "$bin/python" - "$tmp/compose.json" <<'PY'
+import json, sys
+c = json.load(open(sys.argv[1]))
+s = c["services"]
+assert set(s) == {"server", "server-gpu", "prometheus", "grafana"}, set(s)
+assert s["server-gpu"]["profiles"] == ["gpu"] and "profiles" not in s["server"]
+for name in ("server", "server-gpu"):
+    targets = sorted(p["target"] for p in s[name]["ports"])
+    assert targets == [8000, 8080, 50051], (name, targets)
+    assert any(v["target"] == "/checkpoints" for v in s[name]["volumes"]), name
+    assert s[name]["environment"]["IMLE_VLA_CHECKPOINT"], name
+dev = s["server-gpu"]["deploy"]["resources"]["reservations"]["devices"][0]
+assert dev["driver"] == "nvidia" and "gpu" in dev["capabilities"], dev
+assert s["server-gpu"]["build"]["dockerfile"] == "deploy/Dockerfile.cuda"
+assert s["server"]["build"]["dockerfile"] == "deploy/Dockerfile"
+print("compose: services, ports, checkpoint volume, GPU reservation as expected")
+PY
+}
+check "compose services, ports, volumes, GPU reservation" compose_expect
+
+# Prometheus.
+check "promtool check config" promtool check config prometheus/prometheus.yml
+check "promtool check rules" promtool check rules prometheus/rules.yml
+check "promtool test rules" promtool test rules prometheus/rules_test.yml
+prom_targets() {
+  grep -q '"server:8080"' prometheus/prometheus.yml && grep -q 'metrics_path: /metrics' prometheus/prometheus.yml
+}
+check "prometheus scrapes server:8080/metrics" prom_targets
+
+# Grafana: JSON, metric names, every query parsed by promtool, provisioning files.
+dash=grafana/dashboards/imle-vla.json
+check "dashboard is JSON" "$bin/python" -m json.tool "$dash" /dev/null
+check "dashboard and rules use only the server's metric names" \
+  "$bin/python" check_dashboard.py "$dash" prometheus/rules.yml --emit-rules "$tmp/dashboard-queries.yml"
+check "promtool parses every dashboard query" promtool check rules "$tmp/dashboard-queries.yml"
+sed 's/imle_vla_queue_depth/imle_vla_queue_len/' "$dash" >"$tmp/bad-dashboard.json"
+check_rejects "a dashboard with an unknown metric is rejected" \
+  "$bin/python" check_dashboard.py "$tmp/bad-dashboard.json" prometheus/rules.yml --emit-rules "$tmp/x.yml"
+provisioning() {
+  "$bin/python" - <<'PY'
+import json, yaml
+ds = yaml.safe_load(open("grafana/provisioning/datasources/prometheus.yml"))["datasources"]
+assert [d["uid"] for d in ds] == ["prometheus"] and ds[0]["url"] == "http://prometheus:9090", ds
+prov = yaml.safe_load(open("grafana/provisioning/dashboards/imle-vla.yml"))["providers"]
+assert prov[0]["options"]["path"] == "/etc/grafana/dashboards", prov
+for f in ("k8s/prometheus-adapter/values.yaml", "k8s/monitoring/servicemonitor.yaml"):
+    yaml.safe_load(open(f))
+adapter = yaml.safe_load(open("k8s/prometheus-adapter/values.yaml"))["rules"]["custom"][0]
+assert adapter["name"]["as"] == "imle_vla_queue_depth", adapter
+print("grafana provisioning and adapter values parse and point where compose mounts them")
+PY
+}
+check "grafana provisioning / adapter values" provisioning
+
+# Kubernetes: render both kustomizations, validate strictly against the schemas.
+render() { kubectl kustomize "$1" >"$2"; }
+check "kustomize k8s/base" render k8s/base "$tmp/base.yaml"
+check "kustomize k8s/gpu" render k8s/gpu "$tmp/gpu.yaml"
+check "kubernetes-validate --strict (base, gpu)" \
+  "$bin/kubernetes-validate" --strict --quiet -k 1.30.0 "$tmp/base.yaml" "$tmp/gpu.yaml"
+sed 's/readinessProbe:/readinesProbe:/' "$tmp/base.yaml" >"$tmp/bad-k8s.yaml"
+check_rejects "a manifest with a misspelt field is rejected" \
+  "$bin/kubernetes-validate" --strict --quiet "$tmp/bad-k8s.yaml"
+k8s_expect() {
+  "$bin/python" - "$tmp/base.yaml" "$tmp/gpu.yaml" <<'PY'
+import sys, yaml
+def objs(path):
+    return {(o["kind"], o["metadata"]["name"]): o for o in yaml.safe_load_all(open(path)) if o}
+for path, gpu in ((sys.argv[1], False), (sys.argv[2], True)):
+    o = objs(path)
+    c = o[("Deployment", "imle-vla")]["spec"]["template"]["spec"]["containers"][0]
+    assert c["readinessProbe"]["httpGet"] == {"path": "/readyz", "port": "http"}, c["readinessProbe"]
+    assert c["livenessProbe"]["httpGet"] == {"path": "/healthz", "port": "http"}, c["livenessProbe"]
+    ports = {p["name"]: p["containerPort"] for p in c["ports"]}
+    assert ports == {"grpc": 50051, "http": 8080, "ws": 8000}, ports
+    assert o[("Service", "imle-vla-headless")]["spec"]["clusterIP"] == "None"
+    hpa = o[("HorizontalPodAutoscaler", "imle-vla")]["spec"]["metrics"][0]
+    assert hpa["pods"]["metric"]["name"] == "imle_vla_queue_depth", hpa
+    limits = c["resources"]["limits"]
+    assert (limits.get("nvidia.com/gpu") == 1) == gpu, (path, limits)
+    assert c["image"].endswith(":cuda" if gpu else ":cpu"), c["image"]
+print("k8s: probes, ports, headless Service, HPA metric, GPU request only in the gpu variant")
+PY
+}
+check "k8s probes, services, HPA, GPU variant" k8s_expect
+
+# The CUDA build script (not run here: it takes ~10+ minutes; see README).
+check "build-cuda.sh --help" bash build-cuda.sh --help
+
+echo
+if ((failed > 0)); then
+  log "failed: ${failures[*]}"
+fi
+echo "validate: $passed passed, $failed failed"
+((failed == 0))
