@@ -1,6 +1,7 @@
 # The IMLE-VLA policy server with Prometheus and Grafana. From this folder:
 #   docker compose up --build                 # CPU server + monitoring
 #   docker compose --profile gpu up --build   # also the CUDA server (NVIDIA Container Toolkit)
+#   docker compose --profile gpu up --build server-gpu prometheus grafana   # GPU server only
 # Grafana: http://localhost:3000 (dashboard "IMLE-VLA"), Prometheus: http://localhost:9090.
 # Configuration by environment: export the variables below (or put them in deploy/.env).
 
@@ -76,8 +77,8 @@ services:
       - prometheus-data:/prometheus
     ports:
       - "${PROMETHEUS_HOST_PORT:-9090}:9090"
-    depends_on:
-      - server
+    # No depends_on the server: scrapes simply retry, and a GPU-only stack
+    # (`docker compose --profile gpu up server-gpu prometheus grafana`) must not start the CPU one.
     restart: unless-stopped
 
   grafana:
