@@ -1,6 +1,6 @@
 # CPU deployment of the IMLE-VLA policy server: `kubectl apply -k deploy/k8s/base`.
-# Set the image to one your cluster can pull, e.g.
-#   cd deploy/k8s/base && kustomize edit set image imle-vla=registry.example.com/imle-vla:cpu
+# Point the image at a registry your cluster can pull from: add `newName:` below, e.g.
+#   newName: registry.example.com/imle-vla
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:
