@@ -75,6 +75,25 @@ check_rejects() {
 check "shellcheck deploy/*.sh" "$bin/shellcheck" ./*.sh
 check "hadolint Dockerfile Dockerfile.cuda" "$bin/hadolint" --config .hadolint.yaml Dockerfile Dockerfile.cuda
 check "entrypoint maps IMLE_VLA_* to serve flags" bash test-entrypoint.sh
+dockerfile_expect() {
+  "$bin/python" - Dockerfile Dockerfile.cuda <<'PY'
+import re, sys
+for path in sys.argv[1:]:
+    text = re.sub(r"\\\n", " ", open(path).read())
+    stages = re.split(r"(?m)^FROM ", text)
+    assert len(stages) >= 3, f"{path}: expected a build and a runtime stage"
+    final = stages[-1]
+    assert re.search(r"(?m)^USER (?!0\b|root\b)\S+", final), f"{path}: runtime must not run as root"
+    assert re.search(r"(?m)^EXPOSE 50051 8080 8000$", final), f"{path}: EXPOSE 50051 8080 8000"
+    assert re.search(r"(?m)^HEALTHCHECK .*/readyz", final), f"{path}: HEALTHCHECK on /readyz"
+    assert "init-demo" in text and "/models/default" in final, f"{path}: built-in model"
+    assert "--locked" in text and "cargo build --release" in text, f"{path}: locked release build"
+    assert ("--features cuda" in text) == path.endswith(".cuda"), f"{path}: cuda feature"
+    assert re.search(r'ENTRYPOINT \["/usr/local/bin/docker-entrypoint.sh"\]', final), path
+print("Dockerfiles: multi-stage, non-root, ports, /readyz health check, default model")
+PY
+}
+check "Dockerfiles: stages, user, ports, health check, model" dockerfile_expect
 
 # Compose: the v2 CLI's own parser and schema, default and gpu profile.
 compose=("$bin/docker-compose" -f docker-compose.yml)
