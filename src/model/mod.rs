@@ -1,1 +1,17 @@
-//! Pure tensor code.
+//! Pure tensor code: the pi0.5 architecture, its weights and its action heads. No I/O here
+//! beyond reading tensors through a `VarBuilder`.
+
+pub mod attention;
+pub mod config;
+pub mod gemma;
+pub mod heads;
+pub mod layers;
+pub mod pi05;
+pub mod siglip;
+pub mod weights;
+
+pub use config::{GemmaConfig, Pi05Config, SiglipConfig};
+pub use heads::{ActionHead, CimleHead, CimleOutput, FlowHead};
+pub use pi05::{
+    ActionExpert, Pi05Backbone, PrefixInputs, PrefixOutput, SuffixContext, TimeConditioning,
+};

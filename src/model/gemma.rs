@@ -1,0 +1,140 @@
+//! One Gemma decoder layer, split at the attention so two experts can share one softmax.
+//!
+//! A layer first turns its tokens into RoPE'd queries, keys and values (`project`), the caller
+//! runs attention over whatever key set applies (the prefix alone, the cached prefix plus a
+//! suffix, or a joint sequence), and the layer finishes with o_proj, residual, norm, MLP and
+//! residual (`finish`). The VLM uses plain RMSNorm; the pi0.5 action expert uses adaRMS, whose
+//! modulation depends only on the flow time and is therefore computed once per time value.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use super::attention::{apply_rope, split_heads};
+use super::config::GemmaConfig;
+use super::layers::{AdaRmsNorm, GatedMlp, Linear, Modulation, RmsNorm};
+
+/// Queries `[B, Hq, T, hd]` and keys/values `[B, Hkv, T, hd]` of one layer, RoPE applied.
+pub struct Qkv {
+    pub q: Tensor,
+    pub k: Tensor,
+    pub v: Tensor,
+}
+
+/// A layer's two norms, plain (VLM) or adaptive (action expert).
+pub enum LayerNorms {
+    Plain { input: RmsNorm, post: RmsNorm },
+    Adaptive { input: AdaRmsNorm, post: AdaRmsNorm },
+}
+
+/// The adaRMS modulations of one expert layer for one time value.
+#[derive(Clone, Debug)]
+pub struct LayerModulation {
+    pub input: Modulation,
+    pub post: Modulation,
+}
+
+pub struct GemmaLayer {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    mlp: GatedMlp,
+    norms: LayerNorms,
+    cfg: GemmaConfig,
+    eps: f64,
+}
+
+impl GemmaLayer {
+    /// `adaptive`: the action expert's adaRMS (condition width = the expert width).
+    pub fn new(cfg: &GemmaConfig, eps: f64, adaptive: bool, vb: VarBuilder) -> Result<Self> {
+        let (w, hd) = (cfg.width, cfg.head_dim);
+        let att = vb.pp("self_attn");
+        let norms = if adaptive {
+            LayerNorms::Adaptive {
+                input: AdaRmsNorm::new(w, w, vb.pp("input_layernorm"))?,
+                post: AdaRmsNorm::new(w, w, vb.pp("post_attention_layernorm"))?,
+            }
+        } else {
+            LayerNorms::Plain {
+                input: RmsNorm::new(w, eps, vb.pp("input_layernorm"))?,
+                post: RmsNorm::new(w, eps, vb.pp("post_attention_layernorm"))?,
+            }
+        };
+        Ok(Self {
+            q: Linear::new(w, cfg.num_heads * hd, false, att.pp("q_proj"))?,
+            k: Linear::new(w, cfg.num_kv_heads * hd, false, att.pp("k_proj"))?,
+            v: Linear::new(w, cfg.num_kv_heads * hd, false, att.pp("v_proj"))?,
+            o: Linear::new(cfg.num_heads * hd, w, false, att.pp("o_proj"))?,
+            mlp: GatedMlp::new(w, cfg.mlp_dim, vb.pp("mlp"))?,
+            norms,
+            cfg: cfg.clone(),
+            eps,
+        })
+    }
+
+    /// The adaRMS modulation of this layer for condition `cond` (`[rows, width]`).
+    pub fn modulation(&self, cond: &Tensor) -> Result<LayerModulation> {
+        match &self.norms {
+            LayerNorms::Adaptive { input, post } => Ok(LayerModulation {
+                input: input.modulation(cond)?,
+                post: post.modulation(cond)?,
+            }),
+            LayerNorms::Plain { .. } => candle_core::bail!("plain RMSNorm layer has no modulation"),
+        }
+    }
+
+    fn input_norm(&self, x: &Tensor, m: Option<&LayerModulation>) -> Result<Tensor> {
+        match (&self.norms, m) {
+            (LayerNorms::Plain { input, .. }, _) => input.forward(x),
+            (LayerNorms::Adaptive { .. }, Some(m)) => m.input.apply(x, self.eps),
+            (LayerNorms::Adaptive { .. }, None) => {
+                candle_core::bail!("adaRMS layer needs a modulation")
+            }
+        }
+    }
+
+    /// Input norm, q/k/v and RoPE. `cos`/`sin` broadcast as `[B|1, 1, T, hd/2]`.
+    pub fn project(
+        &self,
+        x: &Tensor,
+        m: Option<&LayerModulation>,
+        cos: &Tensor,
+        sin: &Tensor,
+    ) -> Result<Qkv> {
+        let h = self.input_norm(x, m)?;
+        let hd = self.cfg.head_dim;
+        let q = split_heads(&self.q.forward(&h)?, self.cfg.num_heads, hd)?;
+        let k = split_heads(&self.k.forward(&h)?, self.cfg.num_kv_heads, hd)?;
+        let v = split_heads(&self.v.forward(&h)?, self.cfg.num_kv_heads, hd)?;
+        Ok(Qkv {
+            q: apply_rope(&q, cos, sin)?,
+            k: apply_rope(&k, cos, sin)?,
+            v,
+        })
+    }
+
+    /// o_proj, (gated) residual, post-attention norm, MLP, (gated) residual.
+    pub fn finish(&self, x: &Tensor, attn: &Tensor, m: Option<&LayerModulation>) -> Result<Tensor> {
+        let o = self.o.forward(attn)?;
+        match (&self.norms, m) {
+            (LayerNorms::Plain { post, .. }, _) => {
+                let x = (x + o)?;
+                let h = self.mlp.forward(&post.forward(&x)?)?;
+                x + h
+            }
+            (LayerNorms::Adaptive { .. }, Some(m)) => {
+                let x = m.input.residual(x, &o)?;
+                let h = self.mlp.forward(&m.post.apply(&x, self.eps)?)?;
+                m.post.residual(&x, &h)
+            }
+            (LayerNorms::Adaptive { .. }, None) => {
+                candle_core::bail!("adaRMS layer needs a modulation")
+            }
+        }
+    }
+
+    /// Attention scale `head_dim^-0.5`.
+    pub fn attn_scale(&self) -> f64 {
+        (self.cfg.head_dim as f64).powf(-0.5)
+    }
+}

@@ -1,0 +1,169 @@
+//! Small building blocks shared by SigLIP, the VLM and the action expert.
+//!
+//! Everything here is plain candle ops, so the same code runs inference and (with `Var`s behind
+//! the weights) training with autograd.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+/// A dense layer `y = x W^T + b` that folds all leading dimensions into one matrix product.
+///
+/// candle-nn's `Linear` broadcasts the weight over the batch, which turns one large product into
+/// B small ones; a single `[B*T, in] x [in, out]` product is markedly faster on CPU.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get((out_dim, in_dim), "weight")?;
+        let bias = if bias {
+            Some(vb.get(out_dim, "bias")?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    pub fn from_parts(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn out_dim(&self) -> usize {
+        self.weight.dim(0).unwrap_or(0)
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let in_dim = *dims.last().expect("linear input has at least one dim");
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = x.reshape((rows, in_dim))?;
+        let mut y = x2.matmul(&self.weight.t()?)?;
+        if let Some(b) = &self.bias {
+            y = y.broadcast_add(b)?;
+        }
+        let mut out_dims = dims;
+        *out_dims.last_mut().unwrap() = self.weight.dim(0)?;
+        y.reshape(out_dims)
+    }
+}
+
+/// `x * rsqrt(mean(x^2) + eps)` over the last dim, statistics in f32 (as Gemma does).
+pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let dtype = x.dtype();
+    let xf = x.to_dtype(DType::F32)?;
+    let var = xf.sqr()?.mean_keepdim(D::Minus1)?;
+    let inv = (var + eps)?.sqrt()?.recip()?;
+    xf.broadcast_mul(&inv)?.to_dtype(dtype)
+}
+
+/// Gemma's RMSNorm with its learned weight: `normalize(x) * (1 + w)`.
+#[derive(Clone, Debug)]
+pub struct RmsNorm {
+    /// `1 + w`, precomputed at load: the same f32 sum the reference forms on every call.
+    scale: Tensor,
+    eps: f64,
+}
+
+impl RmsNorm {
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        let w = vb.get(dim, "weight")?;
+        let scale = (w.to_dtype(DType::F32)? + 1.0)?.to_dtype(w.dtype())?;
+        Ok(Self { scale, eps })
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        rms_normalize(x, self.eps)?.broadcast_mul(&self.scale)
+    }
+}
+
+/// The per-call modulation of an adaptive RMSNorm: `y = normalize(x) * (1 + scale) + shift`,
+/// with `gate` used by the residual that follows. Shapes broadcast against `[rows, T, width]`.
+#[derive(Clone, Debug)]
+pub struct Modulation {
+    pub one_plus_scale: Tensor,
+    pub shift: Tensor,
+    pub gate: Tensor,
+}
+
+impl Modulation {
+    pub fn apply(&self, x: &Tensor, eps: f64) -> Result<Tensor> {
+        rms_normalize(x, eps)?
+            .broadcast_mul(&self.one_plus_scale)?
+            .broadcast_add(&self.shift)
+    }
+
+    /// Gated residual `x + y * gate`.
+    pub fn residual(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        x + y.broadcast_mul(&self.gate)?
+    }
+}
+
+/// The adaptive RMSNorm of the pi0.5 action expert: a dense layer from the time condition to
+/// `(scale, shift, gate)`. It has no weight of its own.
+#[derive(Clone, Debug)]
+pub struct AdaRmsNorm {
+    dense: Linear,
+    width: usize,
+}
+
+impl AdaRmsNorm {
+    pub fn new(width: usize, cond_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            dense: Linear::new(cond_dim, 3 * width, true, vb.pp("dense"))?,
+            width,
+        })
+    }
+
+    /// `cond` is `[rows, cond_dim]`; the result broadcasts as `[rows, 1, width]`.
+    pub fn modulation(&self, cond: &Tensor) -> Result<Modulation> {
+        let m = self.dense.forward(cond)?.unsqueeze(1)?;
+        let w = self.width;
+        Ok(Modulation {
+            one_plus_scale: (m.narrow(D::Minus1, 0, w)? + 1.0)?,
+            shift: m.narrow(D::Minus1, w, w)?,
+            gate: m.narrow(D::Minus1, 2 * w, w)?,
+        })
+    }
+}
+
+/// Gemma's gated MLP: `down(gelu_tanh(gate(x)) * up(x))`.
+#[derive(Clone, Debug)]
+pub struct GatedMlp {
+    gate: Linear,
+    up: Linear,
+    down: Linear,
+}
+
+impl GatedMlp {
+    pub fn new(width: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            gate: Linear::new(width, hidden, false, vb.pp("gate_proj"))?,
+            up: Linear::new(width, hidden, false, vb.pp("up_proj"))?,
+            down: Linear::new(hidden, width, false, vb.pp("down_proj"))?,
+        })
+    }
+}
+
+impl Module for GatedMlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // candle's `gelu` is the tanh approximation (`gelu_pytorch_tanh`).
+        let h = (self.gate.forward(x)?.gelu()? * self.up.forward(x)?)?;
+        self.down.forward(&h)
+    }
+}
+
+/// `silu`, named as the papers name it.
+pub fn swish(x: &Tensor) -> Result<Tensor> {
+    candle_nn::ops::silu(x)
+}

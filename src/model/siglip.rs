@@ -1,0 +1,131 @@
+//! The SigLIP vision tower (pre-norm ViT without pooling) and PaliGemma's projector.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{LayerNorm, LayerNormConfig, VarBuilder};
+
+use super::attention::{attention, split_heads, Bias};
+use super::config::SiglipConfig;
+use super::layers::Linear;
+
+struct SiglipLayer {
+    ln1: LayerNorm,
+    ln2: LayerNorm,
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl SiglipLayer {
+    fn new(cfg: &SiglipConfig, vb: VarBuilder) -> Result<Self> {
+        let h = cfg.hidden_size;
+        let ln = LayerNormConfig {
+            eps: cfg.layer_norm_eps,
+            ..Default::default()
+        };
+        let att = vb.pp("self_attn");
+        Ok(Self {
+            ln1: candle_nn::layer_norm(h, ln, vb.pp("layer_norm1"))?,
+            ln2: candle_nn::layer_norm(h, ln, vb.pp("layer_norm2"))?,
+            q: Linear::new(h, h, true, att.pp("q_proj"))?,
+            k: Linear::new(h, h, true, att.pp("k_proj"))?,
+            v: Linear::new(h, h, true, att.pp("v_proj"))?,
+            o: Linear::new(h, h, true, att.pp("out_proj"))?,
+            fc1: Linear::new(h, cfg.intermediate_size, true, vb.pp("mlp").pp("fc1"))?,
+            fc2: Linear::new(cfg.intermediate_size, h, true, vb.pp("mlp").pp("fc2"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, heads: usize, head_dim: usize) -> Result<Tensor> {
+        let h = self.ln1.forward(x)?;
+        let q = split_heads(&self.q.forward(&h)?, heads, head_dim)?;
+        let k = split_heads(&self.k.forward(&h)?, heads, head_dim)?;
+        let v = split_heads(&self.v.forward(&h)?, heads, head_dim)?;
+        let a = attention(&q, &k, &v, Bias::None, (head_dim as f64).powf(-0.5))?;
+        let x = (x + self.o.forward(&a)?)?;
+        let h = self
+            .fc2
+            .forward(&self.fc1.forward(&self.ln2.forward(&x)?)?.gelu()?)?;
+        x + h
+    }
+}
+
+/// SigLIP over `[N, 3, S, S]` images in [-1, 1], then the projector: `[N, patches, vlm_width]`.
+pub struct SiglipVision {
+    cfg: SiglipConfig,
+    /// The stride = kernel patch convolution as one matrix product over flattened patches.
+    patch: Linear,
+    position: Tensor,
+    layers: Vec<SiglipLayer>,
+    post_ln: LayerNorm,
+    projector: Linear,
+}
+
+impl SiglipVision {
+    /// `vb` at `...paligemma.model` (holds `vision_tower` and `multi_modal_projector`).
+    pub fn new(cfg: &SiglipConfig, vlm_width: usize, vb: VarBuilder) -> Result<Self> {
+        let vm = vb.pp("vision_tower").pp("vision_model");
+        let emb = vm.pp("embeddings");
+        let (h, p) = (cfg.hidden_size, cfg.patch_size);
+        let conv_w = emb.pp("patch_embedding").get((h, 3, p, p), "weight")?;
+        let conv_b = emb.pp("patch_embedding").get(h, "bias")?;
+        let patch = Linear::from_parts(conv_w.reshape((h, 3 * p * p))?, Some(conv_b));
+        let position = emb
+            .pp("position_embedding")
+            .get((cfg.num_patches(), h), "weight")?;
+        let layers = (0..cfg.num_hidden_layers)
+            .map(|i| SiglipLayer::new(cfg, vm.pp("encoder").pp("layers").pp(i)))
+            .collect::<Result<_>>()?;
+        let ln = LayerNormConfig {
+            eps: cfg.layer_norm_eps,
+            ..Default::default()
+        };
+        let post_ln = candle_nn::layer_norm(h, ln, vm.pp("post_layernorm"))?;
+        let projector = Linear::new(
+            h,
+            vlm_width,
+            true,
+            vb.pp("multi_modal_projector").pp("linear"),
+        )?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            patch,
+            position,
+            layers,
+            post_ln,
+            projector,
+        })
+    }
+
+    pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        let (n, c, hgt, wid) = images.dims4()?;
+        let p = self.cfg.patch_size;
+        if c != 3 || hgt != self.cfg.image_size || wid != self.cfg.image_size {
+            candle_core::bail!(
+                "vision tower expects [N, 3, {s}, {s}] images, got [{n}, {c}, {hgt}, {wid}]",
+                s = self.cfg.image_size
+            );
+        }
+        let (gh, gw) = (hgt / p, wid / p);
+        // [N, 3, gh, p, gw, p] -> [N, gh, gw, 3, p, p]: each patch flattened as (channel, y, x),
+        // the order of the convolution kernel, tokens in row-major patch order.
+        let patches = images
+            .reshape(vec![n, c, gh, p, gw, p])?
+            .permute(vec![0, 2, 4, 1, 3, 5])?
+            .contiguous()?
+            .reshape((n, gh * gw, c * p * p))?;
+        let mut x = self
+            .patch
+            .forward(&patches)?
+            .broadcast_add(&self.position)?;
+        let heads = self.cfg.num_attention_heads;
+        let hd = self.cfg.head_dim();
+        for layer in &self.layers {
+            x = layer.forward(&x, heads, hd)?;
+        }
+        // pi0 feeds the projected tokens unscaled (HF PaliGemma would divide by sqrt(width)).
+        self.projector.forward(&self.post_ln.forward(&x)?)
+    }
+}
