@@ -1,0 +1,333 @@
+//! Camera images: decode what a client sent, resize with padding to the model's resolution the way
+//! openpi does, and scale to the model's `[-1, 1]` CHW layout.
+
+use std::io::Cursor;
+
+use image::imageops::FilterType;
+use image::{ImageFormat, ImageReader, Limits, RgbImage};
+
+use super::error::PreprocessError;
+use crate::engine::ImageData;
+
+/// Largest accepted side, raw or encoded. Far above any camera a policy sees (openpi clients send
+/// 224x224), small enough that a hostile request cannot make us allocate gigabytes.
+pub const MAX_IMAGE_SIDE: u32 = 4096;
+
+/// Turn one client image into RGB8, rejecting anything malformed with a message naming `camera`.
+pub fn decode(img: &ImageData, camera: &str) -> Result<RgbImage, PreprocessError> {
+    match img {
+        ImageData::Raw { height, width, data } => decode_raw(*height, *width, data, camera),
+        ImageData::Encoded(bytes) => decode_encoded(bytes, camera),
+    }
+}
+
+fn check_side(camera: &str, what: &str, value: u32) -> Result<(), PreprocessError> {
+    if value == 0 {
+        return Err(PreprocessError::new(format!(
+            "camera `{camera}`: image {what} is 0; expected 1..={MAX_IMAGE_SIDE}"
+        )));
+    }
+    if value > MAX_IMAGE_SIDE {
+        return Err(PreprocessError::new(format!(
+            "camera `{camera}`: image {what} {value} exceeds the maximum of {MAX_IMAGE_SIDE}"
+        )));
+    }
+    Ok(())
+}
+
+fn decode_raw(
+    height: u32,
+    width: u32,
+    data: &[u8],
+    camera: &str,
+) -> Result<RgbImage, PreprocessError> {
+    check_side(camera, "height", height)?;
+    check_side(camera, "width", width)?;
+    // Both sides are <= 4096, so this cannot overflow usize even on 32-bit targets.
+    let expected = height as usize * width as usize * 3;
+    if data.len() != expected {
+        return Err(PreprocessError::new(format!(
+            "camera `{camera}`: raw RGB image of {height}x{width}x3 needs {expected} bytes, found {}",
+            data.len()
+        )));
+    }
+    RgbImage::from_raw(width, height, data.to_vec()).ok_or_else(|| {
+        PreprocessError::new(format!(
+            "camera `{camera}`: raw buffer does not fit {height}x{width}x3"
+        ))
+    })
+}
+
+fn decode_encoded(bytes: &[u8], camera: &str) -> Result<RgbImage, PreprocessError> {
+    if bytes.is_empty() {
+        return Err(PreprocessError::new(format!(
+            "camera `{camera}`: encoded image is empty; expected JPEG or PNG bytes"
+        )));
+    }
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| PreprocessError::new(format!("camera `{camera}`: cannot read image: {e}")))?;
+    match reader.format() {
+        Some(ImageFormat::Jpeg) | Some(ImageFormat::Png) => {}
+        Some(other) => {
+            return Err(PreprocessError::new(format!(
+                "camera `{camera}`: image format {other:?} is not supported; expected JPEG or PNG"
+            )))
+        }
+        None => {
+            return Err(PreprocessError::new(format!(
+                "camera `{camera}`: {} bytes are neither JPEG nor PNG (unrecognised header)",
+                bytes.len()
+            )))
+        }
+    }
+    // The decoder checks the header against these limits before allocating, which stops
+    // decompression bombs (a tiny PNG claiming 60000x60000 pixels).
+    let mut reader = reader;
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(256 * 1024 * 1024);
+    reader.limits(limits);
+    let decoded = reader.decode().map_err(|e| {
+        PreprocessError::new(format!(
+            "camera `{camera}`: cannot decode image ({} bytes): {e}",
+            bytes.len()
+        ))
+    })?;
+    check_side(camera, "height", decoded.height())?;
+    check_side(camera, "width", decoded.width())?;
+    // Grey, grey+alpha, RGBA and 16-bit images become RGB8; alpha is dropped, not composited,
+    // as `np.asarray(PIL.Image.convert("RGB"))` would do on the client.
+    Ok(decoded.to_rgb8())
+}
+
+/// The size openpi's `resize_with_pad` scales the content to, and the top-left paste offset.
+///
+/// Follows `openpi_client/image_tools._resize_with_pad_pil` operation by operation, in f64 like
+/// Python floats: `ratio = max(w/W, h/H)`, sides truncated with `int(side / ratio)`, offsets
+/// `max(0, int((target - side) / 2))`. One deliberate difference: PIL cannot resize to a side of 0,
+/// which `int()` yields for extreme aspect ratios (a 1x4096 strip); we keep at least one pixel.
+pub fn resize_with_pad_geometry(
+    cur_height: u32,
+    cur_width: u32,
+    height: u32,
+    width: u32,
+) -> (u32, u32, u32, u32) {
+    let ratio = f64::max(
+        cur_width as f64 / width as f64,
+        cur_height as f64 / height as f64,
+    );
+    let resized_height = ((cur_height as f64 / ratio) as u32).clamp(1, height);
+    let resized_width = ((cur_width as f64 / ratio) as u32).clamp(1, width);
+    let pad_height = ((height - resized_height) as f64 / 2.0) as u32;
+    let pad_width = ((width - resized_width) as f64 / 2.0) as u32;
+    (resized_height, resized_width, pad_height, pad_width)
+}
+
+/// Resize keeping the aspect ratio, then pad with black to `height x width`, content centred;
+/// openpi's `resize_with_pad` with PIL's BILINEAR filter. An image already of that size is
+/// returned unchanged (openpi returns it as is, without resampling).
+///
+/// Resampling: PIL's BILINEAR is a triangle kernel whose support is widened by the scale factor
+/// when downscaling (antialiased), with sample centres at `(i + 0.5) * scale` and the window
+/// clipped and renormalised at the borders. `image`'s `FilterType::Triangle` is the same kernel,
+/// the same scaled support, the same centres and the same border renormalisation, so the weights
+/// agree. They differ only in arithmetic: PIL runs the horizontal pass first with 22-bit
+/// fixed-point weights and rounds the intermediate to uint8; `image` runs the vertical pass first
+/// in f32 and rounds once at the end. Pixel values may therefore differ by about one grey level.
+pub fn resize_with_pad(img: &RgbImage, height: u32, width: u32) -> RgbImage {
+    let (cur_width, cur_height) = img.dimensions();
+    if (cur_height, cur_width) == (height, width) {
+        return img.clone();
+    }
+    if height == 0 || width == 0 || cur_height == 0 || cur_width == 0 {
+        return RgbImage::new(width, height);
+    }
+    let (rh, rw, top, left) = resize_with_pad_geometry(cur_height, cur_width, height, width);
+    let resized = image::imageops::resize(img, rw, rh, FilterType::Triangle);
+    let mut out = RgbImage::new(width, height); // zero-initialised: black padding
+    image::imageops::replace(&mut out, &resized, left as i64, top as i64);
+    out
+}
+
+/// CHW f32 in `[-1, 1]`: `x / 255 * 2 - 1`, the scaling openpi applies to uint8 images.
+pub fn to_chw_unit(img: &RgbImage) -> Vec<f32> {
+    let (w, h) = img.dimensions();
+    let plane = w as usize * h as usize;
+    let mut out = vec![0f32; plane * 3];
+    for (i, px) in img.pixels().enumerate() {
+        for c in 0..3 {
+            out[c * plane + i] = px.0[c] as f32 / 255.0 * 2.0 - 1.0;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use image::Rgb;
+
+    fn gradient(width: u32, height: u32) -> RgbImage {
+        RgbImage::from_fn(width, height, |x, y| {
+            Rgb([(x * 7 % 256) as u8, (y * 5 % 256) as u8, 200])
+        })
+    }
+
+    #[test]
+    fn raw_image_round_trips() {
+        let img = gradient(5, 3);
+        let raw = ImageData::Raw { height: 3, width: 5, data: img.as_raw().clone() };
+        assert_eq!(decode(&raw, "base_0_rgb").unwrap(), img);
+    }
+
+    #[test]
+    fn raw_wrong_length_names_camera_and_sizes() {
+        let raw = ImageData::Raw { height: 2, width: 3, data: vec![0; 17] };
+        let e = decode(&raw, "left_wrist_0_rgb").unwrap_err().to_string();
+        assert!(e.contains("left_wrist_0_rgb"), "{e}");
+        assert!(e.contains("18") && e.contains("17"), "{e}");
+    }
+
+    #[test]
+    fn raw_zero_and_huge_sizes_are_rejected() {
+        let zero_h = ImageData::Raw { height: 0, width: 3, data: vec![] };
+        let e = decode(&zero_h, "cam").unwrap_err().to_string();
+        assert!(e.contains("height is 0"), "{e}");
+        let zero_w = ImageData::Raw { height: 3, width: 0, data: vec![] };
+        assert!(decode(&zero_w, "cam").unwrap_err().to_string().contains("width is 0"));
+        let huge = ImageData::Raw { height: 5000, width: 1, data: vec![0; 15000] };
+        let e = decode(&huge, "cam").unwrap_err().to_string();
+        assert!(e.contains("5000") && e.contains("4096"), "{e}");
+    }
+
+    #[test]
+    fn png_round_trip_is_lossless() {
+        let img = gradient(9, 4);
+        let mut bytes = Vec::new();
+        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png).unwrap();
+        let back = decode(&ImageData::Encoded(bytes), "base_0_rgb").unwrap();
+        assert_eq!(back, img);
+    }
+
+    #[test]
+    fn grey_png_becomes_rgb() {
+        let grey = image::GrayImage::from_fn(3, 2, |x, y| image::Luma([(x * 40 + y) as u8]));
+        let mut bytes = Vec::new();
+        grey.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png).unwrap();
+        let back = decode(&ImageData::Encoded(bytes), "cam").unwrap();
+        assert_eq!(back.dimensions(), (3, 2));
+        assert_eq!(back.get_pixel(2, 1).0, [81, 81, 81]);
+    }
+
+    #[test]
+    fn jpeg_decodes_approximately() {
+        let img = RgbImage::from_pixel(16, 8, Rgb([120, 60, 30]));
+        let mut bytes = Vec::new();
+        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Jpeg).unwrap();
+        let back = decode(&ImageData::Encoded(bytes), "cam").unwrap();
+        assert_eq!(back.dimensions(), (16, 8));
+        for (a, b) in back.as_raw().iter().zip(img.as_raw()) {
+            assert!((*a as i32 - *b as i32).abs() <= 4, "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn truncated_jpeg_is_an_error_naming_the_camera() {
+        let img = gradient(32, 32);
+        let mut bytes = Vec::new();
+        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Jpeg).unwrap();
+        bytes.truncate(40); // keeps the JPEG magic, loses the scan
+        let e = decode(&ImageData::Encoded(bytes), "base_0_rgb").unwrap_err().to_string();
+        assert!(e.contains("base_0_rgb") && e.contains("cannot decode"), "{e}");
+    }
+
+    #[test]
+    fn garbage_and_empty_bytes_are_errors() {
+        let e = decode(&ImageData::Encoded(b"not an image at all".to_vec()), "cam")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("neither JPEG nor PNG"), "{e}");
+        let e = decode(&ImageData::Encoded(vec![]), "cam").unwrap_err().to_string();
+        assert!(e.contains("empty"), "{e}");
+    }
+
+    #[test]
+    fn png_bomb_header_is_rejected_by_limits() {
+        // A valid 1x1 PNG whose IHDR is then patched to claim 5000x5000.
+        let mut bytes = Vec::new();
+        RgbImage::new(1, 1).write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png).unwrap();
+        bytes[16..20].copy_from_slice(&5000u32.to_be_bytes());
+        bytes[20..24].copy_from_slice(&5000u32.to_be_bytes());
+        assert!(decode(&ImageData::Encoded(bytes), "cam").is_err());
+    }
+
+    #[test]
+    fn geometry_matches_openpi_rounding() {
+        // (cur_h, cur_w, h, w) -> (resized_h, resized_w, top, left), the right-hand sides printed
+        // by running openpi's `_resize_with_pad_pil` arithmetic in CPython.
+        let cases = [
+            ((480, 640, 224, 224), (168, 224, 28, 0)),
+            ((300, 100, 224, 224), (224, 74, 0, 75)),
+            ((307, 100, 224, 224), (224, 72, 0, 76)),
+            ((10, 20, 224, 224), (112, 224, 56, 0)),
+            ((720, 1280, 224, 224), (126, 224, 49, 0)),
+            ((333, 1000, 224, 224), (74, 224, 75, 0)),
+            ((481, 1001, 224, 224), (107, 224, 58, 0)),
+        ];
+        for ((ch, cw, h, w), want) in cases {
+            assert_eq!(resize_with_pad_geometry(ch, cw, h, w), want, "{ch}x{cw}");
+        }
+        // openpi would ask PIL for a 0-pixel side here; we keep one row.
+        assert_eq!(resize_with_pad_geometry(1, 4096, 224, 224), (1, 224, 111, 0));
+    }
+
+    #[test]
+    fn resize_with_pad_non_square_centres_content_on_black() {
+        let img = RgbImage::from_pixel(40, 20, Rgb([200, 100, 50])); // w 40, h 20
+        let out = resize_with_pad(&img, 16, 16);
+        assert_eq!(out.dimensions(), (16, 16));
+        // Content 16 wide x 8 high, pasted at row 4.
+        for y in 0..16 {
+            for x in 0..16 {
+                let px = out.get_pixel(x, y).0;
+                if (4..12).contains(&y) {
+                    assert_eq!(px, [200, 100, 50], "content at ({x},{y})");
+                } else {
+                    assert_eq!(px, [0, 0, 0], "padding at ({x},{y})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn resize_downscale_averages_like_an_antialiased_filter() {
+        // Alternating black/white columns: a 2x downscale with a scaled-support triangle filter
+        // gives mid grey; a plain 2-tap bilinear sample at the centres would not be uniform.
+        let img = RgbImage::from_fn(64, 64, |x, _| if x % 2 == 0 { Rgb([0; 3]) } else { Rgb([255; 3]) });
+        let out = resize_with_pad(&img, 32, 32);
+        for px in out.pixels().skip(33).take(20) {
+            assert!((px.0[0] as i32 - 128).abs() <= 2, "{:?}", px.0);
+        }
+    }
+
+    #[test]
+    fn resize_same_size_is_identity() {
+        let img = gradient(7, 5);
+        assert_eq!(resize_with_pad(&img, 5, 7), img);
+    }
+
+    #[test]
+    fn chw_scaling_and_layout() {
+        let mut img = RgbImage::new(2, 1);
+        img.put_pixel(0, 0, Rgb([0, 255, 51]));
+        img.put_pixel(1, 0, Rgb([255, 0, 102]));
+        let v = to_chw_unit(&img);
+        assert_eq!(v.len(), 6);
+        let expect = [-1.0, 1.0, 1.0, -1.0, 51.0 / 255.0 * 2.0 - 1.0, 102.0 / 255.0 * 2.0 - 1.0];
+        for (a, b) in v.iter().zip(expect) {
+            assert!((a - b).abs() < 1e-6, "{v:?}");
+        }
+    }
+}

@@ -1,0 +1,304 @@
+//! Prompt tokenisation the PaliGemma way (BOS first, no EOS, no padding in the output), and a
+//! small deterministic tokenizer for the built-in demo model.
+
+use std::path::Path;
+
+use tokenizers::decoders::byte_fallback::ByteFallback;
+use tokenizers::decoders::fuse::Fuse;
+use tokenizers::decoders::sequence::Sequence as DecoderSequence;
+use tokenizers::models::unigram::Unigram;
+use tokenizers::normalizers::replace::Replace;
+use tokenizers::pre_tokenizers::metaspace::{Metaspace, PrependScheme};
+use tokenizers::{AddedToken, DecoderWrapper, Tokenizer};
+
+use super::error::PreprocessError;
+
+/// The BOS token as PaliGemma's `tokenizer.json` (and the demo tokenizer) spell it.
+pub const BOS_TOKEN: &str = "<bos>";
+
+/// A `tokenizer.json` plus the rules of the pi0.5 prompt.
+pub struct PromptTokenizer {
+    tokenizer: Tokenizer,
+    bos_id: u32,
+    max_len: usize,
+}
+
+impl std::fmt::Debug for PromptTokenizer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PromptTokenizer")
+            .field("bos_id", &self.bos_id)
+            .field("max_len", &self.max_len)
+            .finish_non_exhaustive()
+    }
+}
+
+impl PromptTokenizer {
+    /// Load a Hugging Face `tokenizer.json`. `max_len` is the model's token budget (200 for pi0.5),
+    /// BOS included.
+    pub fn from_file(path: &Path, max_len: usize) -> Result<Self, PreprocessError> {
+        let tokenizer = Tokenizer::from_file(path).map_err(|e| {
+            PreprocessError::new(format!("cannot load tokenizer {}: {e}", path.display()))
+        })?;
+        Self::from_tokenizer(tokenizer, max_len)
+            .map_err(|e| PreprocessError::new(format!("tokenizer {}: {e}", path.display())))
+    }
+
+    /// Wrap an already built tokenizer (the demo one, for instance).
+    pub fn from_tokenizer(tokenizer: Tokenizer, max_len: usize) -> Result<Self, PreprocessError> {
+        if max_len < 2 {
+            return Err(PreprocessError::new(format!(
+                "max prompt length must be at least 2 (BOS and one token), found {max_len}"
+            )));
+        }
+        let bos_id = tokenizer.token_to_id(BOS_TOKEN).ok_or_else(|| {
+            PreprocessError::new(format!("vocabulary has no `{BOS_TOKEN}` token"))
+        })?;
+        Ok(Self { tokenizer, bos_id, max_len })
+    }
+
+    pub fn bos_id(&self) -> u32 {
+        self.bos_id
+    }
+
+    pub fn max_len(&self) -> usize {
+        self.max_len
+    }
+
+    pub fn vocab_size(&self) -> usize {
+        self.tokenizer.get_vocab_size(true)
+    }
+
+    pub fn inner(&self) -> &Tokenizer {
+        &self.tokenizer
+    }
+
+    /// BOS followed by the tokens of `text`: SentencePiece's `encode(text, add_bos=True)`.
+    ///
+    /// The tokenizer's own post-processor is bypassed (`add_special_tokens = false`) and BOS is
+    /// prepended here, so a `tokenizer.json` whose template already adds `<bos>` (PaliGemma's
+    /// does) still yields exactly one. Errors if the text is empty or the result exceeds `max_len`
+    /// (openpi truncates with a warning; a server should say so instead of silently dropping the
+    /// end of the prompt, which holds the state and `Action:`).
+    pub fn encode(&self, text: &str) -> Result<Vec<u32>, PreprocessError> {
+        self.encode_segments(&[text])
+    }
+
+    /// BOS, then each segment encoded on its own and concatenated: openpi's no-state prompt is
+    /// `encode(task, add_bos=True) + encode("\n")`, i.e. `encode_segments(&[task, "\n"])`.
+    pub fn encode_segments<S: AsRef<str>>(&self, segments: &[S]) -> Result<Vec<u32>, PreprocessError> {
+        if segments.iter().all(|s| s.as_ref().trim().is_empty()) {
+            return Err(PreprocessError::new("prompt is empty".to_string()));
+        }
+        let mut ids = vec![self.bos_id];
+        for segment in segments {
+            let enc = self
+                .tokenizer
+                .encode(segment.as_ref(), false)
+                .map_err(|e| PreprocessError::new(format!("cannot tokenise prompt: {e}")))?;
+            ids.extend_from_slice(enc.get_ids());
+        }
+        if ids.len() > self.max_len {
+            return Err(PreprocessError::new(format!(
+                "prompt is {} tokens (BOS included), longer than the model's maximum of {}",
+                ids.len(),
+                self.max_len
+            )));
+        }
+        Ok(ids)
+    }
+
+    /// Text of `ids`, special tokens skipped (for logs and tests).
+    pub fn decode(&self, ids: &[u32]) -> Result<String, PreprocessError> {
+        self.tokenizer
+            .decode(ids, true)
+            .map_err(|e| PreprocessError::new(format!("cannot decode tokens: {e}")))
+    }
+}
+
+/// Special ids of the demo tokenizer, the same as PaliGemma's.
+pub const DEMO_PAD_ID: u32 = 0;
+pub const DEMO_EOS_ID: u32 = 1;
+pub const DEMO_BOS_ID: u32 = 2;
+pub const DEMO_UNK_ID: u32 = 3;
+
+/// Common words of robot tasks, given whole-word pieces so demo prompts stay short.
+const DEMO_WORDS: &[&str] = &[
+    "Task", "State", "Action", "the", "a", "an", "and", "to", "in", "on", "of", "into", "onto",
+    "from", "with", "at", "up", "down", "left", "right", "top", "bottom", "front", "back", "pick",
+    "place", "put", "move", "push", "pull", "open", "close", "turn", "grab", "lift", "drop",
+    "stack", "pour", "wipe", "fold", "cup", "bowl", "plate", "box", "drawer", "door", "table",
+    "block", "cube", "bottle", "mug", "lid", "towel", "shelf", "basket", "red", "green", "blue",
+    "yellow", "black", "white", "it", "them", "object", "do", "something", "robot", "arm",
+    "gripper", "stove", "microwave", "cabinet", "sink", "pot", "pan", "spoon", "fork", "knife",
+];
+
+fn demo_vocab() -> Vec<(String, f64)> {
+    let mut vocab: Vec<(String, f64)> = vec![
+        ("<pad>".into(), 0.0),
+        ("<eos>".into(), 0.0),
+        ("<bos>".into(), 0.0),
+        ("<unk>".into(), 0.0),
+    ];
+    // SentencePiece byte-fallback pieces: any character outside the vocabulary becomes its
+    // UTF-8 bytes, so every prompt encodes without <unk>. Scored far below real pieces.
+    for b in 0..=255u8 {
+        vocab.push((format!("<0x{b:02X}>"), -100.0));
+    }
+    // Scores are per piece, and the Unigram model maximises their sum, so a uniform -1 makes it
+    // pick the segmentation with the fewest pieces: whole words and numbers where possible.
+    let mut seen: std::collections::HashSet<String> = vocab.iter().map(|(p, _)| p.clone()).collect();
+    let mut push = |piece: String, vocab: &mut Vec<(String, f64)>| {
+        if seen.insert(piece.clone()) {
+            vocab.push((piece, -1.0));
+        }
+    };
+    push("\u{2581}".into(), &mut vocab);
+    for c in (0x21u8..=0x7e).map(char::from) {
+        push(c.to_string(), &mut vocab);
+    }
+    push("\n".into(), &mut vocab);
+    // State bins (" 0" .. " 255" and a leading "-1"), the bulk of every pi0.5 prompt.
+    for n in -1..=255i32 {
+        push(format!("\u{2581}{n}"), &mut vocab);
+    }
+    for w in DEMO_WORDS {
+        push(format!("\u{2581}{w}"), &mut vocab);
+        push((*w).to_string(), &mut vocab);
+    }
+    vocab
+}
+
+/// A small deterministic SentencePiece-style tokenizer for the built-in demo model.
+///
+/// Layout like PaliGemma's: `<pad>` 0, `<eos>` 1, `<bos>` 2, `<unk>` 3, then the 256 byte
+/// fallback pieces, printable ASCII, `\n`, `▁`-prefixed numbers -1..=255 and common task words;
+/// under 1024 ids in all. Spaces become `▁` (a normaliser, as in Gemma's `tokenizer.json`), then
+/// a Metaspace split without a prepended `▁` (Gemma's SentencePiece has no dummy prefix). Save
+/// it with `tokenizer.save(path, false)` and load it with [`PromptTokenizer::from_file`].
+pub fn build_demo_tokenizer() -> Tokenizer {
+    let vocab = demo_vocab();
+    let model = Unigram::from(vocab, Some(DEMO_UNK_ID as usize), true)
+        .expect("demo vocabulary is non-empty and contains <unk>");
+    let mut tokenizer = Tokenizer::new(model);
+    tokenizer.with_normalizer(Some(Replace::new(" ", "\u{2581}").expect("literal pattern")));
+    tokenizer.with_pre_tokenizer(Some(Metaspace::new('\u{2581}', PrependScheme::Never, true)));
+    let decoders: Vec<DecoderWrapper> = vec![
+        Replace::new("\u{2581}", " ").expect("literal pattern").into(),
+        ByteFallback::new().into(),
+        Fuse::new().into(),
+    ];
+    tokenizer.with_decoder(Some(DecoderSequence::new(decoders)));
+    tokenizer.add_special_tokens(&[
+        AddedToken::from("<pad>", true),
+        AddedToken::from("<eos>", true),
+        AddedToken::from("<bos>", true),
+        AddedToken::from("<unk>", true),
+    ]);
+    tokenizer
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::preprocess::prompt::{discretize_state, pi05_prompt, pi05_prompt_segments, PromptFormat};
+
+    fn demo(max_len: usize) -> PromptTokenizer {
+        PromptTokenizer::from_tokenizer(build_demo_tokenizer(), max_len).unwrap()
+    }
+
+    #[test]
+    fn demo_layout_matches_paligemma_specials() {
+        let t = build_demo_tokenizer();
+        assert!(t.get_vocab_size(true) <= 1024, "{}", t.get_vocab_size(true));
+        assert_eq!(t.token_to_id("<pad>"), Some(DEMO_PAD_ID));
+        assert_eq!(t.token_to_id("<eos>"), Some(DEMO_EOS_ID));
+        assert_eq!(t.token_to_id("<bos>"), Some(DEMO_BOS_ID));
+        assert_eq!(t.token_to_id("<unk>"), Some(DEMO_UNK_ID));
+    }
+
+    #[test]
+    fn demo_is_deterministic() {
+        let a = build_demo_tokenizer().to_string(false).unwrap();
+        let b = build_demo_tokenizer().to_string(false).unwrap();
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn save_load_encode_decode_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tokenizer.json");
+        build_demo_tokenizer().save(&path, false).unwrap();
+        let tok = PromptTokenizer::from_file(&path, 200).unwrap();
+        let bins = discretize_state(&[-1.0, -0.5, 0.0, 0.25, 0.999, 2.0, -3.0, 0.1]);
+        let prompt = pi05_prompt("pick_up the red cup", Some(&bins));
+        let ids = tok.encode(&prompt).unwrap();
+        assert_eq!(ids[0], DEMO_BOS_ID);
+        assert_eq!(ids.iter().filter(|&&i| i == DEMO_BOS_ID).count(), 1);
+        assert!(!ids.contains(&DEMO_EOS_ID) && !ids.contains(&DEMO_PAD_ID));
+        assert!(!ids.contains(&DEMO_UNK_ID));
+        assert!(ids.iter().all(|&i| (i as usize) < 1024));
+        assert_eq!(tok.decode(&ids).unwrap(), prompt);
+        // Whole-number pieces keep the state compact: one token per bin.
+        let state_tokens = tok.encode(" 0 64 128 160 255 255 -1 140").unwrap().len() - 1;
+        assert_eq!(state_tokens, 8);
+    }
+
+    #[test]
+    fn any_ascii_and_unicode_survives() {
+        let tok = demo(1000);
+        let all_ascii: String = (0x20u8..=0x7e).map(char::from).collect();
+        for text in [all_ascii.as_str(), "tab\there", "café ☕ 把杯子拿起来", "a\n\nb"] {
+            let ids = tok.encode(text).unwrap();
+            assert!(!ids.contains(&DEMO_UNK_ID), "{text}");
+            assert_eq!(tok.decode(&ids).unwrap(), text);
+        }
+    }
+
+    #[test]
+    fn segments_match_openpi_no_state_layout() {
+        let tok = demo(200);
+        let segs = pi05_prompt_segments("open_drawer", None, PromptFormat::Openpi);
+        let ids = tok.encode_segments(&segs).unwrap();
+        let task = tok.encode("open drawer").unwrap();
+        let newline = tok.inner().token_to_id("\n").unwrap();
+        assert_eq!(ids[..task.len()], task[..]);
+        assert_eq!(ids[task.len()..], [newline]);
+    }
+
+    #[test]
+    fn bos_is_not_doubled_by_a_template() {
+        // PaliGemma's tokenizer.json adds <bos> through its post-processor; we must not add two.
+        let mut t = build_demo_tokenizer();
+        let template = tokenizers::processors::template::TemplateProcessing::builder()
+            .try_single("<bos> $A")
+            .unwrap()
+            .special_tokens(vec![("<bos>", DEMO_BOS_ID)])
+            .build()
+            .unwrap();
+        t.with_post_processor(Some(template));
+        let tok = PromptTokenizer::from_tokenizer(t, 50).unwrap();
+        let ids = tok.encode("pick up").unwrap();
+        assert_eq!(ids.iter().filter(|&&i| i == DEMO_BOS_ID).count(), 1);
+    }
+
+    #[test]
+    fn errors_are_precise() {
+        let tok = demo(5);
+        assert!(tok.encode("").unwrap_err().to_string().contains("empty"));
+        assert!(tok.encode("  ").is_err());
+        let e = tok.encode("pick up the red cup and the blue bowl").unwrap_err().to_string();
+        assert!(e.contains("maximum of 5"), "{e}");
+        let n: usize = e.split_whitespace().nth(2).unwrap().parse().unwrap();
+        assert!(n > 5, "{e}");
+        assert!(tok.encode("pick up").is_ok());
+
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("nope.json");
+        let e = PromptTokenizer::from_file(&missing, 200).unwrap_err().to_string();
+        assert!(e.contains("nope.json"), "{e}");
+        let bad = dir.path().join("bad.json");
+        std::fs::write(&bad, "{not json").unwrap();
+        assert!(PromptTokenizer::from_file(&bad, 200).is_err());
+        assert!(PromptTokenizer::from_tokenizer(build_demo_tokenizer(), 1).is_err());
+    }
+}
