@@ -1,0 +1,118 @@
+//! The built-in demo model: a small pi0.5-architecture checkpoint with deterministic weights, a
+//! tokenizer and norm stats, written to a directory and then loaded by the normal path. It lets
+//! everything run without a download; its actions are well-formed but mean nothing.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+
+use super::config::{CheckpointConfig, HeadsConfig, ModelSpec, PromptStyle};
+use crate::model::config::{GemmaConfig, Pi05Config, SiglipConfig};
+use crate::model::weights::expected_tensors;
+use crate::preprocess::norm_stats::{NormStats, Stats};
+use crate::preprocess::tokenizer::build_demo_tokenizer;
+
+/// Sizes of the demo model: every part of pi0.5, small enough to answer in milliseconds.
+pub fn demo_config() -> Pi05Config {
+    Pi05Config {
+        vlm: GemmaConfig {
+            width: 128,
+            depth: 3,
+            mlp_dim: 256,
+            num_heads: 4,
+            num_kv_heads: 1,
+            head_dim: 32,
+        },
+        expert: GemmaConfig {
+            width: 64,
+            depth: 3,
+            mlp_dim: 128,
+            num_heads: 4,
+            num_kv_heads: 1,
+            head_dim: 32,
+        },
+        vision: SiglipConfig {
+            hidden_size: 64,
+            intermediate_size: 128,
+            num_hidden_layers: 2,
+            num_attention_heads: 2,
+            patch_size: 14,
+            image_size: 112,
+            layer_norm_eps: 1e-6,
+        },
+        vocab_size: 1024,
+        action_dim: 32,
+        action_horizon: 15,
+        min_period: 4e-3,
+        max_period: 4.0,
+        rms_norm_eps: 1e-6,
+        rope_theta: 10_000.0,
+    }
+}
+
+/// Deterministic random weights for `cfg`: `N(0,1)/sqrt(fan_in)` for matrices, `0.1 N(0,1)` for
+/// vectors (so no norm or bias is trivially zero), from a fixed seed.
+pub fn random_weights(cfg: &Pi05Config, seed: u64) -> Result<HashMap<String, Tensor>> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut out = HashMap::new();
+    for (name, shape, _) in expected_tensors(cfg) {
+        let n: usize = shape.iter().product();
+        let scale = if shape.len() == 1 {
+            0.1
+        } else {
+            1.0 / (shape[1..].iter().product::<usize>() as f32).sqrt()
+        };
+        let v: Vec<f32> = (0..n)
+            .map(|_| {
+                let x: f32 = StandardNormal.sample(&mut rng);
+                scale * x
+            })
+            .collect();
+        out.insert(name, Tensor::from_vec(v, shape, &Device::Cpu)?);
+    }
+    Ok(out)
+}
+
+/// Write the demo checkpoint (config.json, model.safetensors, tokenizer.json, norm_stats.json).
+pub fn write_demo_checkpoint(dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let cfg = demo_config();
+    let weights = random_weights(&cfg, 0)?;
+    candle_core::safetensors::save(&weights, dir.join("model.safetensors"))?;
+    build_demo_tokenizer()
+        .save(dir.join("tokenizer.json"), false)
+        .map_err(|e| anyhow::anyhow!("cannot write tokenizer.json: {e}"))?;
+    // DROID-shaped stats: 7 joints + gripper in, 7 joint velocities + gripper position out.
+    let range = |lo: f32, hi: f32, n: usize| Stats {
+        mean: Some(vec![(lo + hi) / 2.0; n]),
+        std: Some(vec![(hi - lo) / 4.0; n]),
+        q01: Some(vec![lo; n]),
+        q99: Some(vec![hi; n]),
+    };
+    let stats = NormStats {
+        state: Some(range(-2.5, 2.5, 8)),
+        actions: range(-1.0, 1.0, 8),
+    };
+    stats
+        .save_openpi(&dir.join("norm_stats.json"))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    CheckpointConfig {
+        model_id: "imle-vla-demo".into(),
+        model: ModelSpec::Explicit(Box::new(cfg)),
+        weights: "model.safetensors".into(),
+        heads: HeadsConfig::default(),
+        default_head: Some("cimle".into()),
+        tokenizer: "tokenizer.json".into(),
+        max_token_len: 200,
+        robot: "droid".into(),
+        state_in_prompt: true,
+        state_pad_to: None,
+        prompt_style: PromptStyle::Openpi,
+    }
+    .save(dir)
+}
