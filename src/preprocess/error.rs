@@ -33,7 +33,10 @@ mod tests {
     #[test]
     fn display_is_the_message_alone() {
         let e = PreprocessError::new("camera `base_0_rgb`: expected 3 bytes, found 2");
-        assert_eq!(e.to_string(), "camera `base_0_rgb`: expected 3 bytes, found 2");
+        assert_eq!(
+            e.to_string(),
+            "camera `base_0_rgb`: expected 3 bytes, found 2"
+        );
         assert_eq!(e.message(), e.0);
         let boxed: Box<dyn std::error::Error> = Box::new(e);
         assert!(boxed.to_string().contains("base_0_rgb"));

@@ -16,7 +16,11 @@ pub const MAX_IMAGE_SIDE: u32 = 4096;
 /// Turn one client image into RGB8, rejecting anything malformed with a message naming `camera`.
 pub fn decode(img: &ImageData, camera: &str) -> Result<RgbImage, PreprocessError> {
     match img {
-        ImageData::Raw { height, width, data } => decode_raw(*height, *width, data, camera),
+        ImageData::Raw {
+            height,
+            width,
+            data,
+        } => decode_raw(*height, *width, data, camera),
         ImageData::Encoded(bytes) => decode_encoded(bytes, camera),
     }
 }
@@ -178,13 +182,21 @@ mod tests {
     #[test]
     fn raw_image_round_trips() {
         let img = gradient(5, 3);
-        let raw = ImageData::Raw { height: 3, width: 5, data: img.as_raw().clone() };
+        let raw = ImageData::Raw {
+            height: 3,
+            width: 5,
+            data: img.as_raw().clone(),
+        };
         assert_eq!(decode(&raw, "base_0_rgb").unwrap(), img);
     }
 
     #[test]
     fn raw_wrong_length_names_camera_and_sizes() {
-        let raw = ImageData::Raw { height: 2, width: 3, data: vec![0; 17] };
+        let raw = ImageData::Raw {
+            height: 2,
+            width: 3,
+            data: vec![0; 17],
+        };
         let e = decode(&raw, "left_wrist_0_rgb").unwrap_err().to_string();
         assert!(e.contains("left_wrist_0_rgb"), "{e}");
         assert!(e.contains("18") && e.contains("17"), "{e}");
@@ -192,12 +204,27 @@ mod tests {
 
     #[test]
     fn raw_zero_and_huge_sizes_are_rejected() {
-        let zero_h = ImageData::Raw { height: 0, width: 3, data: vec![] };
+        let zero_h = ImageData::Raw {
+            height: 0,
+            width: 3,
+            data: vec![],
+        };
         let e = decode(&zero_h, "cam").unwrap_err().to_string();
         assert!(e.contains("height is 0"), "{e}");
-        let zero_w = ImageData::Raw { height: 3, width: 0, data: vec![] };
-        assert!(decode(&zero_w, "cam").unwrap_err().to_string().contains("width is 0"));
-        let huge = ImageData::Raw { height: 5000, width: 1, data: vec![0; 15000] };
+        let zero_w = ImageData::Raw {
+            height: 3,
+            width: 0,
+            data: vec![],
+        };
+        assert!(decode(&zero_w, "cam")
+            .unwrap_err()
+            .to_string()
+            .contains("width is 0"));
+        let huge = ImageData::Raw {
+            height: 5000,
+            width: 1,
+            data: vec![0; 15000],
+        };
         let e = decode(&huge, "cam").unwrap_err().to_string();
         assert!(e.contains("5000") && e.contains("4096"), "{e}");
     }
@@ -206,7 +233,8 @@ mod tests {
     fn png_round_trip_is_lossless() {
         let img = gradient(9, 4);
         let mut bytes = Vec::new();
-        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png).unwrap();
+        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
+            .unwrap();
         let back = decode(&ImageData::Encoded(bytes), "base_0_rgb").unwrap();
         assert_eq!(back, img);
     }
@@ -215,7 +243,8 @@ mod tests {
     fn grey_png_becomes_rgb() {
         let grey = image::GrayImage::from_fn(3, 2, |x, y| image::Luma([(x * 40 + y) as u8]));
         let mut bytes = Vec::new();
-        grey.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png).unwrap();
+        grey.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
+            .unwrap();
         let back = decode(&ImageData::Encoded(bytes), "cam").unwrap();
         assert_eq!(back.dimensions(), (3, 2));
         assert_eq!(back.get_pixel(2, 1).0, [81, 81, 81]);
@@ -225,7 +254,8 @@ mod tests {
     fn jpeg_decodes_approximately() {
         let img = RgbImage::from_pixel(16, 8, Rgb([120, 60, 30]));
         let mut bytes = Vec::new();
-        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Jpeg).unwrap();
+        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Jpeg)
+            .unwrap();
         let back = decode(&ImageData::Encoded(bytes), "cam").unwrap();
         assert_eq!(back.dimensions(), (16, 8));
         for (a, b) in back.as_raw().iter().zip(img.as_raw()) {
@@ -237,10 +267,16 @@ mod tests {
     fn truncated_jpeg_is_an_error_naming_the_camera() {
         let img = gradient(32, 32);
         let mut bytes = Vec::new();
-        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Jpeg).unwrap();
+        img.write_to(&mut Cursor::new(&mut bytes), ImageFormat::Jpeg)
+            .unwrap();
         bytes.truncate(40); // keeps the JPEG magic, loses the scan
-        let e = decode(&ImageData::Encoded(bytes), "base_0_rgb").unwrap_err().to_string();
-        assert!(e.contains("base_0_rgb") && e.contains("cannot decode"), "{e}");
+        let e = decode(&ImageData::Encoded(bytes), "base_0_rgb")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("base_0_rgb") && e.contains("cannot decode"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -249,7 +285,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("neither JPEG nor PNG"), "{e}");
-        let e = decode(&ImageData::Encoded(vec![]), "cam").unwrap_err().to_string();
+        let e = decode(&ImageData::Encoded(vec![]), "cam")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("empty"), "{e}");
     }
 
@@ -257,10 +295,36 @@ mod tests {
     fn png_bomb_header_is_rejected_by_limits() {
         // A valid 1x1 PNG whose IHDR is then patched to claim 5000x5000.
         let mut bytes = Vec::new();
-        RgbImage::new(1, 1).write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png).unwrap();
+        RgbImage::new(1, 1)
+            .write_to(&mut Cursor::new(&mut bytes), ImageFormat::Png)
+            .unwrap();
         bytes[16..20].copy_from_slice(&5000u32.to_be_bytes());
         bytes[20..24].copy_from_slice(&5000u32.to_be_bytes());
-        assert!(decode(&ImageData::Encoded(bytes), "cam").is_err());
+        // Recompute the IHDR CRC (over type + data, bytes 12..29) so only the size is wrong.
+        let crc = crc32(&bytes[12..29]);
+        bytes[29..33].copy_from_slice(&crc.to_be_bytes());
+        let e = decode(&ImageData::Encoded(bytes), "cam")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("cam") && e.to_lowercase().contains("limit"),
+            "{e}"
+        );
+    }
+
+    fn crc32(data: &[u8]) -> u32 {
+        let mut crc = 0xffff_ffffu32;
+        for &b in data {
+            crc ^= b as u32;
+            for _ in 0..8 {
+                crc = if crc & 1 == 1 {
+                    (crc >> 1) ^ 0xedb8_8320
+                } else {
+                    crc >> 1
+                };
+            }
+        }
+        !crc
     }
 
     #[test]
@@ -280,7 +344,10 @@ mod tests {
             assert_eq!(resize_with_pad_geometry(ch, cw, h, w), want, "{ch}x{cw}");
         }
         // openpi would ask PIL for a 0-pixel side here; we keep one row.
-        assert_eq!(resize_with_pad_geometry(1, 4096, 224, 224), (1, 224, 111, 0));
+        assert_eq!(
+            resize_with_pad_geometry(1, 4096, 224, 224),
+            (1, 224, 111, 0)
+        );
     }
 
     #[test]
@@ -302,14 +369,20 @@ mod tests {
     }
 
     #[test]
-    fn resize_downscale_averages_like_an_antialiased_filter() {
-        // Alternating black/white columns: a 2x downscale with a scaled-support triangle filter
-        // gives mid grey; a plain 2-tap bilinear sample at the centres would not be uniform.
-        let img = RgbImage::from_fn(64, 64, |x, _| if x % 2 == 0 { Rgb([0; 3]) } else { Rgb([255; 3]) });
-        let out = resize_with_pad(&img, 32, 32);
-        for px in out.pixels().skip(33).take(20) {
-            assert!((px.0[0] as i32 - 128).abs() <= 2, "{:?}", px.0);
-        }
+    fn resize_downscale_uses_scaled_support_like_pil() {
+        // 8x4 -> 2x1 is a 4x downscale. PIL's antialiased BILINEAR weights pixel j of output 0 by
+        // 1 - |j + 0.5 - 2| / 4 over j in 0..6 (sum 3.5), so a lone white column 5 contributes
+        // 255 * 0.125 / 3.5 = 9.1 to output 0 and 255 * 0.875 / 3.5 = 63.75 to output 1. A
+        // plain 2-tap bilinear sample would read columns 1-2 and 5-6 only: 0 and 127.5.
+        let img = RgbImage::from_fn(
+            8,
+            4,
+            |x, _| if x == 5 { Rgb([255; 3]) } else { Rgb([0; 3]) },
+        );
+        let out = resize_with_pad(&img, 1, 2);
+        assert_eq!(out.dimensions(), (2, 1));
+        assert_eq!(out.get_pixel(0, 0).0, [9; 3]);
+        assert_eq!(out.get_pixel(1, 0).0, [64; 3]);
     }
 
     #[test]
@@ -325,7 +398,14 @@ mod tests {
         img.put_pixel(1, 0, Rgb([255, 0, 102]));
         let v = to_chw_unit(&img);
         assert_eq!(v.len(), 6);
-        let expect = [-1.0, 1.0, 1.0, -1.0, 51.0 / 255.0 * 2.0 - 1.0, 102.0 / 255.0 * 2.0 - 1.0];
+        let expect = [
+            -1.0,
+            1.0,
+            1.0,
+            -1.0,
+            51.0 / 255.0 * 2.0 - 1.0,
+            102.0 / 255.0 * 2.0 - 1.0,
+        ];
         for (a, b) in v.iter().zip(expect) {
             assert!((a - b).abs() < 1e-6, "{v:?}");
         }

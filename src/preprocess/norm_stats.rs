@@ -104,7 +104,10 @@ pub fn normalize_quantile_with(
     x: &[f32],
     eps: QuantileEps,
 ) -> Result<Vec<f32>, PreprocessError> {
-    Ok(normalize_quantile_f64(stats, x, eps)?.into_iter().map(|v| v as f32).collect())
+    Ok(normalize_quantile_f64(stats, x, eps)?
+        .into_iter()
+        .map(|v| v as f32)
+        .collect())
 }
 
 /// The normalised values in f64, as NumPy computes them from float64 stats; discretising these
@@ -233,8 +236,8 @@ impl NormStats {
     /// Read an openpi `norm_stats.json`.
     pub fn load_openpi(path: &Path) -> Result<NormStats, PreprocessError> {
         let where_ = path.display();
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| err(format!("cannot read {where_}: {e}")))?;
+        let text =
+            std::fs::read_to_string(path).map_err(|e| err(format!("cannot read {where_}: {e}")))?;
         let root: Value = serde_json::from_str(&text)
             .map_err(|e| err(format!("{where_} is not valid JSON: {e}")))?;
         let table = root
@@ -249,7 +252,10 @@ impl NormStats {
         };
         let actions = read("actions")?
             .ok_or_else(|| err(format!("{where_}: `norm_stats` has no `actions` entry")))?;
-        Ok(NormStats { state: read("state")?, actions })
+        Ok(NormStats {
+            state: read("state")?,
+            actions,
+        })
     }
 
     /// Read LeRobot stats through `policy_preprocessor.json`; returns the stats, the safetensors
@@ -277,10 +283,16 @@ impl NormStats {
         let file = step
             .get("state_file")
             .and_then(Value::as_str)
-            .ok_or_else(|| err(format!("{where_}: the normalizer step names no `state_file`")))?;
+            .ok_or_else(|| {
+                err(format!(
+                    "{where_}: the normalizer step names no `state_file`"
+                ))
+            })?;
         // The name comes from a file we did not write: keep it inside the checkpoint directory.
         if file.is_empty() || file.contains(['/', '\\']) || file == ".." || file == "." {
-            return Err(err(format!("{where_}: state_file `{file}` is not a plain file name")));
+            return Err(err(format!(
+                "{where_}: state_file `{file}` is not a plain file name"
+            )));
         }
         let cfg = step.get("config").cloned().unwrap_or(Value::Null);
         let eps = cfg.get("eps").and_then(Value::as_f64).unwrap_or(1e-8) as f32;
@@ -298,28 +310,36 @@ impl NormStats {
                 Some("IDENTITY") if ft == "STATE" => {}
                 Some(other) => {
                     return Err(err(format!(
-                        "{where_}: {ft} normalisation is {other}; only QUANTILES is supported (pi0.5)"
-                    )))
+                    "{where_}: {ft} normalisation is {other}; only QUANTILES is supported (pi0.5)"
+                )))
                 }
             }
         }
         let path = config.parent().unwrap_or(Path::new(".")).join(file);
-        let bytes = std::fs::read(&path)
-            .map_err(|e| err(format!("cannot read normalizer stats {}: {e}", path.display())))?;
+        let bytes = std::fs::read(&path).map_err(|e| {
+            err(format!(
+                "cannot read normalizer stats {}: {e}",
+                path.display()
+            ))
+        })?;
         let st = safetensors::SafeTensors::deserialize(&bytes)
             .map_err(|e| err(format!("{} is not a safetensors file: {e}", path.display())))?;
         let feature = |prefix: &str| -> Result<Option<Stats>, PreprocessError> {
             let get = |stat: &str| tensor_f32(&st, &format!("{prefix}.{stat}"), &path);
-            let s = Stats { mean: get("mean")?, std: get("std")?, q01: get("q01")?, q99: get("q99")? };
+            let s = Stats {
+                mean: get("mean")?,
+                std: get("std")?,
+                q01: get("q01")?,
+                q99: get("q99")?,
+            };
             if s == Stats::default() {
                 return Ok(None);
             }
             check_stats(&s, &format!("{}: `{prefix}`", path.display()))?;
             Ok(Some(s))
         };
-        let actions = feature("action")?.ok_or_else(|| {
-            err(format!("{}: no `action.*` statistics", path.display()))
-        })?;
+        let actions = feature("action")?
+            .ok_or_else(|| err(format!("{}: no `action.*` statistics", path.display())))?;
         let state = if state_mode.as_deref() == Some("IDENTITY") {
             None
         } else {
@@ -348,7 +368,9 @@ impl NormStats {
 }
 
 fn find_named(dir: &Path, name: &str, depth: usize, out: &mut Vec<PathBuf>) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
     for entry in entries.flatten() {
         let p = entry.path();
         if p.is_dir() {
@@ -374,30 +396,50 @@ fn vec_from_json(v: &Value, what: &str) -> Result<Option<Vec<f32>>, PreprocessEr
             })
             .collect::<Result<Vec<_>, _>>()
             .map(Some),
-        other => Err(err(format!("{what} is {other}, expected a list of numbers"))),
+        other => Err(err(format!(
+            "{what} is {other}, expected a list of numbers"
+        ))),
     }
 }
 
 fn stats_from_json(v: &Value, what: &str) -> Result<Stats, PreprocessError> {
-    let obj = v.as_object().ok_or_else(|| err(format!("{what} is not an object")))?;
+    let obj = v
+        .as_object()
+        .ok_or_else(|| err(format!("{what} is not an object")))?;
     let field = |k: &str| match obj.get(k) {
         None => Ok(None),
         Some(x) => vec_from_json(x, &format!("{what}.{k}")),
     };
-    let s = Stats { mean: field("mean")?, std: field("std")?, q01: field("q01")?, q99: field("q99")? };
+    let s = Stats {
+        mean: field("mean")?,
+        std: field("std")?,
+        q01: field("q01")?,
+        q99: field("q99")?,
+    };
     check_stats(&s, what)?;
     Ok(s)
 }
 
 fn check_stats(s: &Stats, what: &str) -> Result<(), PreprocessError> {
-    for (name, v) in [("mean", &s.mean), ("std", &s.std), ("q01", &s.q01), ("q99", &s.q99)] {
+    for (name, v) in [
+        ("mean", &s.mean),
+        ("std", &s.std),
+        ("q01", &s.q01),
+        ("q99", &s.q99),
+    ] {
         if let Some(v) = v {
             if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                return Err(err(format!("{what}.{name}[{i}] is {}, expected a finite number", v[i])));
+                return Err(err(format!(
+                    "{what}.{name}[{i}] is {}, expected a finite number",
+                    v[i]
+                )));
             }
         }
     }
-    for (a, b, an, bn) in [(&s.mean, &s.std, "mean", "std"), (&s.q01, &s.q99, "q01", "q99")] {
+    for (a, b, an, bn) in [
+        (&s.mean, &s.std, "mean", "std"),
+        (&s.q01, &s.q99, "q01", "q99"),
+    ] {
         match (a, b) {
             (Some(a), Some(b)) if a.len() != b.len() => {
                 return Err(err(format!(
@@ -407,7 +449,9 @@ fn check_stats(s: &Stats, what: &str) -> Result<(), PreprocessError> {
                 )))
             }
             (Some(_), None) | (None, Some(_)) => {
-                return Err(err(format!("{what}: {an} and {bn} must both be present or both absent")))
+                return Err(err(format!(
+                    "{what}: {an} and {bn} must both be present or both absent"
+                )))
             }
             _ => {}
         }
@@ -418,7 +462,9 @@ fn check_stats(s: &Stats, what: &str) -> Result<(), PreprocessError> {
 fn stats_to_json(s: &Stats, what: &str) -> Result<Value, PreprocessError> {
     check_stats(s, what)?;
     let (Some(mean), Some(std)) = (&s.mean, &s.std) else {
-        return Err(err(format!("{what} stats need mean and std to be saved in openpi's format")));
+        return Err(err(format!(
+            "{what} stats need mean and std to be saved in openpi's format"
+        )));
     };
     Ok(json!({ "mean": mean, "std": std, "q01": s.q01, "q99": s.q99 }))
 }
@@ -445,13 +491,22 @@ fn tensor_f32(
     }
     let data = view.data();
     let values: Vec<f32> = match view.dtype() {
-        Dtype::F32 => data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect(),
+        Dtype::F32 => data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect(),
         Dtype::F64 => data
             .chunks_exact(8)
             .map(|b| f64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as f32)
             .collect(),
-        Dtype::BF16 => data.chunks_exact(2).map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
-        Dtype::F16 => data.chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+        Dtype::BF16 => data
+            .chunks_exact(2)
+            .map(|b| half::bf16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
+        Dtype::F16 => data
+            .chunks_exact(2)
+            .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+            .collect(),
         other => {
             return Err(err(format!(
                 "{}: tensor `{key}` has dtype {other:?}, expected a float type",
@@ -460,7 +515,10 @@ fn tensor_f32(
         }
     };
     if values.len() != n {
-        return Err(err(format!("{}: tensor `{key}` data is truncated", file.display())));
+        return Err(err(format!(
+            "{}: tensor `{key}` data is truncated",
+            file.display()
+        )));
     }
     Ok(Some(values))
 }
@@ -487,7 +545,7 @@ mod tests {
         assert!((n[0] + 1.0).abs() < 1e-6);
         assert!((n[1] - 1.0).abs() < 1e-6);
         assert!((n[2] + 1.0).abs() < 1e-6); // q01 == q99: (x - q01) / 1e-6 = 0 -> -1
-        // Beyond q99: openpi does not clip.
+                                            // Beyond q99: openpi does not clip.
         let far = normalize_quantile(&s, &[20.0]).unwrap();
         assert!((far[0] - 3.0).abs() < 1e-5, "{far:?}");
         // Shorter input uses the first stats only (openpi slices stats to x).
@@ -499,9 +557,21 @@ mod tests {
         let s = stats(&[0.0], &[1.0]);
         let e = normalize_quantile(&s, &[1.0, 2.0]).unwrap_err().to_string();
         assert!(e.contains('2') && e.contains('1'), "{e}");
-        let no_q = Stats { mean: Some(vec![0.0]), std: Some(vec![1.0]), q01: None, q99: None };
-        assert!(normalize_quantile(&no_q, &[1.0]).unwrap_err().to_string().contains("q01"));
-        let bad = Stats { q01: Some(vec![0.0, 1.0]), q99: Some(vec![1.0]), ..Default::default() };
+        let no_q = Stats {
+            mean: Some(vec![0.0]),
+            std: Some(vec![1.0]),
+            q01: None,
+            q99: None,
+        };
+        assert!(normalize_quantile(&no_q, &[1.0])
+            .unwrap_err()
+            .to_string()
+            .contains("q01"));
+        let bad = Stats {
+            q01: Some(vec![0.0, 1.0]),
+            q99: Some(vec![1.0]),
+            ..Default::default()
+        };
         assert!(normalize_quantile(&bad, &[1.0]).is_err());
     }
 
@@ -533,7 +603,9 @@ mod tests {
     fn unnormalize_errors_and_lerobot_rule() {
         let s = stats(&[0.0, 0.0], &[1.0, 1.0]);
         let mut short = vec![0.0; 3];
-        let e = unnormalize_actions_quantile(&s, &mut short, 2, 2).unwrap_err().to_string();
+        let e = unnormalize_actions_quantile(&s, &mut short, 2, 2)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("3 values") && e.contains('4'), "{e}");
         let mut narrow = vec![0.0; 2];
         assert!(unnormalize_actions_quantile(&s, &mut narrow, 2, 1).is_err());
@@ -560,19 +632,28 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let ns = NormStats {
             state: Some(stats(&[0.1, -0.25], &[0.9, 3.0])),
-            actions: Stats { q01: None, q99: None, ..stats(&[1.0], &[2.0]) },
+            actions: Stats {
+                q01: None,
+                q99: None,
+                ..stats(&[1.0], &[2.0])
+            },
         };
-        let path = dir.path().join("assets/physical-intelligence/libero/norm_stats.json");
+        let path = dir
+            .path()
+            .join("assets/physical-intelligence/libero/norm_stats.json");
         ns.save_openpi(&path).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();
         let v: Value = serde_json::from_str(&text).unwrap();
         assert!(v["norm_stats"]["actions"]["q01"].is_null());
         assert_eq!(v["norm_stats"]["state"]["q99"][1], json!(3.0));
-        let (back, src) = NormStats::load_dir_with_source(dir.path()).unwrap().unwrap();
+        let (back, src) = NormStats::load_dir_with_source(dir.path())
+            .unwrap()
+            .unwrap();
         assert_eq!(back, ns);
         assert_eq!(src, StatsSource::Openpi { path: path.clone() });
         // A second candidate makes the choice ambiguous.
-        ns.save_openpi(&dir.path().join("assets/other/norm_stats.json")).unwrap();
+        ns.save_openpi(&dir.path().join("assets/other/norm_stats.json"))
+            .unwrap();
         let e = NormStats::load_dir(dir.path()).unwrap_err().to_string();
         assert!(e.contains("several"), "{e}");
         // One directly in the directory wins.
@@ -595,15 +676,36 @@ mod tests {
         assert_eq!(ns.state.as_ref().unwrap().q01, Some(vec![0.0, 1.0]));
         assert_eq!(ns.actions.q99, Some(vec![1.0]));
 
-        std::fs::write(&p, r#"{"norm_stats": {"state": {"mean": [1.0], "std": [1.0]}}}"#).unwrap();
-        assert!(NormStats::load_dir(dir.path()).unwrap_err().to_string().contains("actions"));
-        std::fs::write(&p, r#"{"norm_stats": {"actions": {"mean": [1.0], "std": [1.0, 2.0]}}}"#).unwrap();
+        std::fs::write(
+            &p,
+            r#"{"norm_stats": {"state": {"mean": [1.0], "std": [1.0]}}}"#,
+        )
+        .unwrap();
+        assert!(NormStats::load_dir(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("actions"));
+        std::fs::write(
+            &p,
+            r#"{"norm_stats": {"actions": {"mean": [1.0], "std": [1.0, 2.0]}}}"#,
+        )
+        .unwrap();
         let e = NormStats::load_dir(dir.path()).unwrap_err().to_string();
         assert!(e.contains("mean has 1") && e.contains("std has 2"), "{e}");
-        std::fs::write(&p, r#"{"norm_stats": {"actions": {"mean": ["x"], "std": [1.0]}}}"#).unwrap();
-        assert!(NormStats::load_dir(dir.path()).unwrap_err().to_string().contains("mean[0]"));
+        std::fs::write(
+            &p,
+            r#"{"norm_stats": {"actions": {"mean": ["x"], "std": [1.0]}}}"#,
+        )
+        .unwrap();
+        assert!(NormStats::load_dir(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("mean[0]"));
         std::fs::write(&p, "{").unwrap();
-        assert!(NormStats::load_dir(dir.path()).unwrap_err().to_string().contains("JSON"));
+        assert!(NormStats::load_dir(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("JSON"));
         let empty = tempfile::tempdir().unwrap();
         assert_eq!(NormStats::load_dir(empty.path()).unwrap(), None);
     }
@@ -622,7 +724,13 @@ mod tests {
         std::fs::write(dir.join("policy_preprocessor.json"), pre.to_string()).unwrap();
         let bytes: Vec<(String, Vec<u8>, usize)> = tensors
             .iter()
-            .map(|(k, v)| (k.to_string(), v.iter().flat_map(|x| x.to_le_bytes()).collect(), v.len()))
+            .map(|(k, v)| {
+                (
+                    k.to_string(),
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                    v.len(),
+                )
+            })
             .collect();
         let views: Vec<(String, TensorView<'_>)> = bytes
             .iter()
@@ -655,8 +763,16 @@ mod tests {
                 ("observation.images.base_0_rgb.mean", vec![0.4, 0.4, 0.4]),
             ],
         );
-        let (ns, src) = NormStats::load_dir_with_source(dir.path()).unwrap().unwrap();
-        assert_eq!(src, StatsSource::LeRobot { path: dir.path().join(file), eps: 1e-8 });
+        let (ns, src) = NormStats::load_dir_with_source(dir.path())
+            .unwrap()
+            .unwrap();
+        assert_eq!(
+            src,
+            StatsSource::LeRobot {
+                path: dir.path().join(file),
+                eps: 1e-8
+            }
+        );
         assert_eq!(src.quantile_eps(), QuantileEps::LeRobot(1e-8));
         let st = ns.state.unwrap();
         assert_eq!(st.q01, Some(vec![-1.0, 0.0]));
@@ -666,10 +782,12 @@ mod tests {
 
         // A renamed step file is followed too.
         let other = tempfile::tempdir().unwrap();
-        write_lerobot(other.path(), "stats_custom.safetensors", quant.clone(), &[
-            ("action.q01", vec![0.0]),
-            ("action.q99", vec![1.0]),
-        ]);
+        write_lerobot(
+            other.path(),
+            "stats_custom.safetensors",
+            quant.clone(),
+            &[("action.q01", vec![0.0]), ("action.q99", vec![1.0])],
+        );
         let ns = NormStats::load_dir(other.path()).unwrap().unwrap();
         assert_eq!(ns.state, None);
         assert_eq!(ns.actions.q99, Some(vec![1.0]));
@@ -679,7 +797,12 @@ mod tests {
     fn lerobot_errors_are_precise() {
         let dir = tempfile::tempdir().unwrap();
         let quant = json!({"STATE": "QUANTILES", "ACTION": "QUANTILES"});
-        write_lerobot(dir.path(), "n.safetensors", quant.clone(), &[("action.q01", vec![0.0, 1.0]), ("action.q99", vec![1.0])]);
+        write_lerobot(
+            dir.path(),
+            "n.safetensors",
+            quant.clone(),
+            &[("action.q01", vec![0.0, 1.0]), ("action.q99", vec![1.0])],
+        );
         let e = NormStats::load_dir(dir.path()).unwrap_err().to_string();
         assert!(e.contains("q01 has 2") && e.contains("q99 has 1"), "{e}");
 
@@ -690,23 +813,50 @@ mod tests {
         ];
         write_lerobot(dir.path(), "n.safetensors", quant.clone(), &half_state);
         let e = NormStats::load_dir(dir.path()).unwrap_err().to_string();
-        assert!(e.contains("observation.state") && e.contains("both be present"), "{e}");
+        assert!(
+            e.contains("observation.state") && e.contains("both be present"),
+            "{e}"
+        );
 
-        write_lerobot(dir.path(), "n.safetensors", quant.clone(), &[("observation.state.q01", vec![0.0])]);
+        write_lerobot(
+            dir.path(),
+            "n.safetensors",
+            quant.clone(),
+            &[("observation.state.q01", vec![0.0])],
+        );
         let e = NormStats::load_dir(dir.path()).unwrap_err().to_string();
         assert!(e.contains("no `action.*`"), "{e}");
 
-        write_lerobot(dir.path(), "n.safetensors", json!({"ACTION": "MEAN_STD"}), &[("action.mean", vec![0.0])]);
+        write_lerobot(
+            dir.path(),
+            "n.safetensors",
+            json!({"ACTION": "MEAN_STD"}),
+            &[("action.mean", vec![0.0])],
+        );
         let e = NormStats::load_dir(dir.path()).unwrap_err().to_string();
         assert!(e.contains("MEAN_STD"), "{e}");
 
         write_lerobot(dir.path(), "../escape.safetensors", quant.clone(), &[]);
-        assert!(NormStats::load_dir(dir.path()).unwrap_err().to_string().contains("plain file name"));
+        assert!(NormStats::load_dir(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("plain file name"));
 
-        write_lerobot(dir.path(), "n.safetensors", quant, &[("action.q01", vec![0.0]), ("action.q99", vec![1.0])]);
+        write_lerobot(
+            dir.path(),
+            "n.safetensors",
+            quant,
+            &[("action.q01", vec![0.0]), ("action.q99", vec![1.0])],
+        );
         std::fs::write(dir.path().join("n.safetensors"), b"garbage").unwrap();
-        assert!(NormStats::load_dir(dir.path()).unwrap_err().to_string().contains("safetensors"));
+        assert!(NormStats::load_dir(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("safetensors"));
         std::fs::remove_file(dir.path().join("n.safetensors")).unwrap();
-        assert!(NormStats::load_dir(dir.path()).unwrap_err().to_string().contains("n.safetensors"));
+        assert!(NormStats::load_dir(dir.path())
+            .unwrap_err()
+            .to_string()
+            .contains("n.safetensors"));
     }
 }

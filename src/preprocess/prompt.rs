@@ -37,7 +37,10 @@ pub enum PromptFormat {
 /// `-1`), anything at or above 1 - 1/128 gives 255; NaN gives 255 (NumPy sorts NaN last). That is
 /// why the result is signed.
 pub fn discretize_state(normalized: &[f32]) -> Vec<i32> {
-    normalized.iter().map(|&x| discretize_one(x as f64)).collect()
+    normalized
+        .iter()
+        .map(|&x| discretize_one(x as f64))
+        .collect()
 }
 
 /// [`discretize_state`] after zero-padding to `pad_to` values (if shorter), as LeRobot's first
@@ -59,9 +62,17 @@ pub(crate) fn discretize_one(x: f64) -> i32 {
     if x.is_nan() {
         return STATE_BINS as i32 - 1;
     }
-    // Number of edges <= x (NumPy's `side='right'` search), minus one.
-    let below = (0..STATE_BINS).partition_point(|&i| edge(i) <= x);
-    below as i32 - 1
+    // Number of edges <= x (NumPy's `side='right'` search), by bisection over the edge index.
+    let (mut lo, mut hi) = (0usize, STATE_BINS);
+    while lo < hi {
+        let mid = (lo + hi) / 2;
+        if edge(mid) <= x {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    lo as i32 - 1
 }
 
 fn edge(i: usize) -> f64 {
@@ -72,8 +83,9 @@ fn edge(i: usize) -> f64 {
 pub fn clean_task(task: &str) -> String {
     // Python's isspace() also counts the ASCII separators U+001C..U+001F, which Rust's
     // `char::is_whitespace` does not.
-    let trimmed = task.trim_matches(|c: char| c.is_whitespace() || ('\u{1c}'..='\u{1f}').contains(&c));
-    trimmed.replace('_', " ").replace('\n', " ")
+    let trimmed =
+        task.trim_matches(|c: char| c.is_whitespace() || ('\u{1c}'..='\u{1f}').contains(&c));
+    trimmed.replace(['_', '\n'], " ")
 }
 
 /// The pi0.5 prompt as one string, openpi layout. With state this is exactly the text openpi
@@ -94,7 +106,10 @@ pub fn pi05_prompt_segments(
     match (state_bins, format) {
         (Some(bins), _) => {
             let state: Vec<String> = bins.iter().map(|b| b.to_string()).collect();
-            vec![format!("Task: {cleaned}, State: {};\nAction: ", state.join(" "))]
+            vec![format!(
+                "Task: {cleaned}, State: {};\nAction: ",
+                state.join(" ")
+            )]
         }
         (None, PromptFormat::Openpi) => vec![cleaned, "\n".to_string()],
         (None, PromptFormat::LeRobot) => vec![format!("Task: {cleaned};\nAction: ")],
@@ -125,7 +140,10 @@ mod tests {
         for (x, want) in cases {
             assert_eq!(discretize_state(&[x]), vec![want], "x = {x}");
         }
-        assert_eq!(discretize_state(&[-7.0, f32::NAN, f32::INFINITY, f32::NEG_INFINITY]), vec![-1, 255, 255, -1]);
+        assert_eq!(
+            discretize_state(&[-7.0, f32::NAN, f32::INFINITY, f32::NEG_INFINITY]),
+            vec![-1, 255, 255, -1]
+        );
     }
 
     #[test]

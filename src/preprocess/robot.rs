@@ -32,8 +32,14 @@ impl RobotPreset {
         Self {
             name: "droid".into(),
             cameras: vec![
-                ("observation/exterior_image_1_left".into(), "base_0_rgb".into()),
-                ("observation/wrist_image_left".into(), "left_wrist_0_rgb".into()),
+                (
+                    "observation/exterior_image_1_left".into(),
+                    "base_0_rgb".into(),
+                ),
+                (
+                    "observation/wrist_image_left".into(),
+                    "left_wrist_0_rgb".into(),
+                ),
             ],
             state_keys: vec![
                 ("observation/joint_position".into(), 7),
@@ -63,8 +69,15 @@ impl RobotPreset {
     pub fn generic(slots: &[&str], state_dim: usize, action_dim: usize) -> Self {
         Self {
             name: "generic".into(),
-            cameras: slots.iter().map(|s| (s.to_string(), s.to_string())).collect(),
-            state_keys: if state_dim == 0 { vec![] } else { vec![("state".into(), state_dim)] },
+            cameras: slots
+                .iter()
+                .map(|s| (s.to_string(), s.to_string()))
+                .collect(),
+            state_keys: if state_dim == 0 {
+                vec![]
+            } else {
+                vec![("state".into(), state_dim)]
+            },
             action_dim,
             prompt_key: "prompt".into(),
         }
@@ -90,17 +103,27 @@ impl RobotPreset {
 
     /// The model slot a client key fills.
     pub fn slot_for_key(&self, key: &str) -> Option<&str> {
-        self.cameras.iter().find(|(k, _)| k == key).map(|(_, s)| s.as_str())
+        self.cameras
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, s)| s.as_str())
     }
 
     /// The client key that fills a model slot.
     pub fn key_for_slot(&self, slot: &str) -> Option<&str> {
-        self.cameras.iter().find(|(_, s)| s == slot).map(|(k, _)| k.as_str())
+        self.cameras
+            .iter()
+            .find(|(_, s)| s == slot)
+            .map(|(k, _)| k.as_str())
     }
 
     /// Model slots this robot never fills (sent to the model as absent cameras).
     pub fn absent_slots(&self) -> Vec<&'static str> {
-        MODEL_SLOTS.iter().copied().filter(|s| self.key_for_slot(s).is_none()).collect()
+        MODEL_SLOTS
+            .iter()
+            .copied()
+            .filter(|s| self.key_for_slot(s).is_none())
+            .collect()
     }
 
     /// Concatenate the state arrays in preset order, checking each one's length. `get` looks a
@@ -138,8 +161,14 @@ mod tests {
     #[test]
     fn droid_layout() {
         let d = RobotPreset::droid();
-        assert_eq!(d.slot_for_key("observation/exterior_image_1_left"), Some("base_0_rgb"));
-        assert_eq!(d.slot_for_key("observation/wrist_image_left"), Some("left_wrist_0_rgb"));
+        assert_eq!(
+            d.slot_for_key("observation/exterior_image_1_left"),
+            Some("base_0_rgb")
+        );
+        assert_eq!(
+            d.slot_for_key("observation/wrist_image_left"),
+            Some("left_wrist_0_rgb")
+        );
         assert_eq!(d.absent_slots(), vec!["right_wrist_0_rgb"]);
         assert_eq!(d.state_dim(), 8);
         assert_eq!(d.action_dim, 8);
@@ -149,7 +178,10 @@ mod tests {
     fn libero_layout() {
         let l = RobotPreset::libero();
         assert_eq!(l.key_for_slot("base_0_rgb"), Some("observation/image"));
-        assert_eq!(l.key_for_slot("left_wrist_0_rgb"), Some("observation/wrist_image"));
+        assert_eq!(
+            l.key_for_slot("left_wrist_0_rgb"),
+            Some("observation/wrist_image")
+        );
         assert_eq!(l.key_for_slot("right_wrist_0_rgb"), None);
         assert_eq!(l.state_dim(), 8);
         assert_eq!(l.action_dim, 7);
@@ -158,14 +190,23 @@ mod tests {
     #[test]
     fn by_name_and_generic() {
         assert_eq!(RobotPreset::by_name("droid").unwrap(), RobotPreset::droid());
-        assert_eq!(RobotPreset::by_name("libero").unwrap(), RobotPreset::libero());
+        assert_eq!(
+            RobotPreset::by_name("libero").unwrap(),
+            RobotPreset::libero()
+        );
         let g = RobotPreset::by_name("generic").unwrap();
         assert!(g.absent_slots().is_empty());
-        assert_eq!(g.slot_for_key("right_wrist_0_rgb"), Some("right_wrist_0_rgb"));
+        assert_eq!(
+            g.slot_for_key("right_wrist_0_rgb"),
+            Some("right_wrist_0_rgb")
+        );
         let e = RobotPreset::by_name("aloha").unwrap_err().to_string();
         assert!(e.contains("aloha") && e.contains("droid"), "{e}");
         let g = RobotPreset::generic(&["base_0_rgb"], 14, 14);
-        assert_eq!(g.absent_slots(), vec!["left_wrist_0_rgb", "right_wrist_0_rgb"]);
+        assert_eq!(
+            g.absent_slots(),
+            vec!["left_wrist_0_rgb", "right_wrist_0_rgb"]
+        );
         assert_eq!(g.state_keys, vec![("state".to_string(), 14)]);
     }
 
@@ -181,11 +222,20 @@ mod tests {
         assert_eq!(s, vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.5]);
 
         obs.insert("observation/joint_position", &joints[..6]);
-        let e = d.gather_state(|k| obs.get(k).copied()).unwrap_err().to_string();
-        assert!(e.contains("joint_position") && e.contains("6 values") && e.contains('7'), "{e}");
+        let e = d
+            .gather_state(|k| obs.get(k).copied())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("joint_position") && e.contains("6 values") && e.contains('7'),
+            "{e}"
+        );
         obs.remove("observation/gripper_position");
         obs.insert("observation/joint_position", &joints);
-        let e = d.gather_state(|k| obs.get(k).copied()).unwrap_err().to_string();
+        let e = d
+            .gather_state(|k| obs.get(k).copied())
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("missing `observation/gripper_position`"), "{e}");
     }
 }

@@ -53,7 +53,11 @@ impl PromptTokenizer {
         let bos_id = tokenizer.token_to_id(BOS_TOKEN).ok_or_else(|| {
             PreprocessError::new(format!("vocabulary has no `{BOS_TOKEN}` token"))
         })?;
-        Ok(Self { tokenizer, bos_id, max_len })
+        Ok(Self {
+            tokenizer,
+            bos_id,
+            max_len,
+        })
     }
 
     pub fn bos_id(&self) -> u32 {
@@ -85,7 +89,10 @@ impl PromptTokenizer {
 
     /// BOS, then each segment encoded on its own and concatenated: openpi's no-state prompt is
     /// `encode(task, add_bos=True) + encode("\n")`, i.e. `encode_segments(&[task, "\n"])`.
-    pub fn encode_segments<S: AsRef<str>>(&self, segments: &[S]) -> Result<Vec<u32>, PreprocessError> {
+    pub fn encode_segments<S: AsRef<str>>(
+        &self,
+        segments: &[S],
+    ) -> Result<Vec<u32>, PreprocessError> {
         if segments.iter().all(|s| s.as_ref().trim().is_empty()) {
             return Err(PreprocessError::new("prompt is empty".to_string()));
         }
@@ -123,13 +130,84 @@ pub const DEMO_UNK_ID: u32 = 3;
 
 /// Common words of robot tasks, given whole-word pieces so demo prompts stay short.
 const DEMO_WORDS: &[&str] = &[
-    "Task", "State", "Action", "the", "a", "an", "and", "to", "in", "on", "of", "into", "onto",
-    "from", "with", "at", "up", "down", "left", "right", "top", "bottom", "front", "back", "pick",
-    "place", "put", "move", "push", "pull", "open", "close", "turn", "grab", "lift", "drop",
-    "stack", "pour", "wipe", "fold", "cup", "bowl", "plate", "box", "drawer", "door", "table",
-    "block", "cube", "bottle", "mug", "lid", "towel", "shelf", "basket", "red", "green", "blue",
-    "yellow", "black", "white", "it", "them", "object", "do", "something", "robot", "arm",
-    "gripper", "stove", "microwave", "cabinet", "sink", "pot", "pan", "spoon", "fork", "knife",
+    "Task",
+    "State",
+    "Action",
+    "the",
+    "a",
+    "an",
+    "and",
+    "to",
+    "in",
+    "on",
+    "of",
+    "into",
+    "onto",
+    "from",
+    "with",
+    "at",
+    "up",
+    "down",
+    "left",
+    "right",
+    "top",
+    "bottom",
+    "front",
+    "back",
+    "pick",
+    "place",
+    "put",
+    "move",
+    "push",
+    "pull",
+    "open",
+    "close",
+    "turn",
+    "grab",
+    "lift",
+    "drop",
+    "stack",
+    "pour",
+    "wipe",
+    "fold",
+    "cup",
+    "bowl",
+    "plate",
+    "box",
+    "drawer",
+    "door",
+    "table",
+    "block",
+    "cube",
+    "bottle",
+    "mug",
+    "lid",
+    "towel",
+    "shelf",
+    "basket",
+    "red",
+    "green",
+    "blue",
+    "yellow",
+    "black",
+    "white",
+    "it",
+    "them",
+    "object",
+    "do",
+    "something",
+    "robot",
+    "arm",
+    "gripper",
+    "stove",
+    "microwave",
+    "cabinet",
+    "sink",
+    "pot",
+    "pan",
+    "spoon",
+    "fork",
+    "knife",
 ];
 
 fn demo_vocab() -> Vec<(String, f64)> {
@@ -146,7 +224,8 @@ fn demo_vocab() -> Vec<(String, f64)> {
     }
     // Scores are per piece, and the Unigram model maximises their sum, so a uniform -1 makes it
     // pick the segmentation with the fewest pieces: whole words and numbers where possible.
-    let mut seen: std::collections::HashSet<String> = vocab.iter().map(|(p, _)| p.clone()).collect();
+    let mut seen: std::collections::HashSet<String> =
+        vocab.iter().map(|(p, _)| p.clone()).collect();
     let mut push = |piece: String, vocab: &mut Vec<(String, f64)>| {
         if seen.insert(piece.clone()) {
             vocab.push((piece, -1.0));
@@ -180,10 +259,14 @@ pub fn build_demo_tokenizer() -> Tokenizer {
     let model = Unigram::from(vocab, Some(DEMO_UNK_ID as usize), true)
         .expect("demo vocabulary is non-empty and contains <unk>");
     let mut tokenizer = Tokenizer::new(model);
-    tokenizer.with_normalizer(Some(Replace::new(" ", "\u{2581}").expect("literal pattern")));
+    tokenizer.with_normalizer(Some(
+        Replace::new(" ", "\u{2581}").expect("literal pattern"),
+    ));
     tokenizer.with_pre_tokenizer(Some(Metaspace::new('\u{2581}', PrependScheme::Never, true)));
     let decoders: Vec<DecoderWrapper> = vec![
-        Replace::new("\u{2581}", " ").expect("literal pattern").into(),
+        Replace::new("\u{2581}", " ")
+            .expect("literal pattern")
+            .into(),
         ByteFallback::new().into(),
         Fuse::new().into(),
     ];
@@ -200,7 +283,9 @@ pub fn build_demo_tokenizer() -> Tokenizer {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::preprocess::prompt::{discretize_state, pi05_prompt, pi05_prompt_segments, PromptFormat};
+    use crate::preprocess::prompt::{
+        discretize_state, pi05_prompt, pi05_prompt_segments, PromptFormat,
+    };
 
     fn demo(max_len: usize) -> PromptTokenizer {
         PromptTokenizer::from_tokenizer(build_demo_tokenizer(), max_len).unwrap()
@@ -247,7 +332,12 @@ mod tests {
     fn any_ascii_and_unicode_survives() {
         let tok = demo(1000);
         let all_ascii: String = (0x20u8..=0x7e).map(char::from).collect();
-        for text in [all_ascii.as_str(), "tab\there", "café ☕ 把杯子拿起来", "a\n\nb"] {
+        for text in [
+            all_ascii.as_str(),
+            "tab\there",
+            "café ☕ 把杯子拿起来",
+            "a\n\nb",
+        ] {
             let ids = tok.encode(text).unwrap();
             assert!(!ids.contains(&DEMO_UNK_ID), "{text}");
             assert_eq!(tok.decode(&ids).unwrap(), text);
@@ -286,7 +376,10 @@ mod tests {
         let tok = demo(5);
         assert!(tok.encode("").unwrap_err().to_string().contains("empty"));
         assert!(tok.encode("  ").is_err());
-        let e = tok.encode("pick up the red cup and the blue bowl").unwrap_err().to_string();
+        let e = tok
+            .encode("pick up the red cup and the blue bowl")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("maximum of 5"), "{e}");
         let n: usize = e.split_whitespace().nth(2).unwrap().parse().unwrap();
         assert!(n > 5, "{e}");
@@ -294,7 +387,9 @@ mod tests {
 
         let dir = tempfile::tempdir().unwrap();
         let missing = dir.path().join("nope.json");
-        let e = PromptTokenizer::from_file(&missing, 200).unwrap_err().to_string();
+        let e = PromptTokenizer::from_file(&missing, 200)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("nope.json"), "{e}");
         let bad = dir.path().join("bad.json");
         std::fs::write(&bad, "{not json").unwrap();
