@@ -140,6 +140,12 @@ pub fn resize_with_pad_geometry(
 /// agree. They differ only in arithmetic: PIL runs the horizontal pass first with 22-bit
 /// fixed-point weights and rounds the intermediate to uint8; `image` runs the vertical pass first
 /// in f32 and rounds once at the end. Pixel values may therefore differ by about one grey level.
+///
+/// LeRobot's pi0.5 (and openpi's PyTorch model) resize inside the model instead, with
+/// `F.interpolate(mode="bilinear", align_corners=False)`: the same geometry and centred black
+/// padding, but NOT antialiased (2-tap bilinear at any scale) and on float images without
+/// rounding. Only images that are not already at the model size are affected; openpi's clients
+/// send 224x224 resized with PIL, which this function reproduces.
 pub fn resize_with_pad(img: &RgbImage, height: u32, width: u32) -> RgbImage {
     let (cur_width, cur_height) = img.dimensions();
     if (cur_height, cur_width) == (height, width) {

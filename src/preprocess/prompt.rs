@@ -9,12 +9,16 @@
 //!
 //! openpi discretises the state at its own length (8 for DROID): `TokenizePrompt` runs before
 //! `PadStatesAndActions`. LeRobot's pi0.5 processor differs in two ways, both exposed here:
-//! - its first release (v0.4, Oct 2025) zero-padded the normalised state to `max_state_dim` (32)
-//!   before discretising, so the prompt carried 32 numbers (the padding as bin 128); the padding
-//!   was dropped in March 2026 and it now matches openpi. Use [`discretize_state_padded`].
+//! - LeRobot v0.4.x zero-padded the normalised state to `max_state_dim` (32) before
+//!   discretising, so the prompt carried 32 numbers (the padding as bin 128); v0.5.0 dropped the
+//!   padding and matches openpi. For checkpoints trained on v0.4.x use
+//!   [`discretize_state_padded`] or [`pi05_state_bins`] with `Some(32)`.
 //! - when the state is left out of the prompt (its MEM option) it writes
 //!   `"Task: {task};\nAction: "` in one piece, where openpi writes the task and a newline.
 //!   Use [`PromptFormat::LeRobot`].
+
+use super::error::PreprocessError;
+use super::norm_stats::{normalize_quantile_f64, QuantileEps, Stats};
 
 /// Number of state bins.
 pub const STATE_BINS: usize = 256;
@@ -43,8 +47,8 @@ pub fn discretize_state(normalized: &[f32]) -> Vec<i32> {
         .collect()
 }
 
-/// [`discretize_state`] after zero-padding to `pad_to` values (if shorter), as LeRobot's first
-/// pi0.5 release did with `max_state_dim` (32). `None` is openpi's behaviour.
+/// [`discretize_state`] after zero-padding to `pad_to` values (if shorter), as LeRobot v0.4.x
+/// did with `max_state_dim` (32). `None` is openpi's (and LeRobot >= 0.5's) behaviour.
 pub fn discretize_state_padded(normalized: &[f32], pad_to: Option<usize>) -> Vec<i32> {
     let mut bins = discretize_state(normalized);
     if let Some(n) = pad_to {
@@ -53,6 +57,25 @@ pub fn discretize_state_padded(normalized: &[f32], pad_to: Option<usize>) -> Vec
         }
     }
     bins
+}
+
+/// Raw robot state to prompt bins in one step: quantile-normalise in f64 (as NumPy does with
+/// float64 stats) and discretise without an intermediate f32 rounding, then pad like
+/// [`discretize_state_padded`].
+pub fn pi05_state_bins(
+    stats: &Stats,
+    raw_state: &[f32],
+    eps: QuantileEps,
+    pad_to: Option<usize>,
+) -> Result<Vec<i32>, PreprocessError> {
+    let normalized = normalize_quantile_f64(stats, raw_state, eps)?;
+    let mut bins: Vec<i32> = normalized.into_iter().map(discretize_one).collect();
+    if let Some(n) = pad_to {
+        if bins.len() < n {
+            bins.resize(n, discretize_one(0.0));
+        }
+    }
+    Ok(bins)
 }
 
 /// One value through `digitize(x, edges) - 1` with edges `-1 + i/128`, i in 0..256. The edges
@@ -163,6 +186,27 @@ mod tests {
         assert_eq!(b, vec![0, 192, 128, 128]);
         assert_eq!(discretize_state_padded(&[-1.0, 0.5], None), vec![0, 192]);
         assert_eq!(discretize_state_padded(&[0.1; 5], Some(3)).len(), 5);
+    }
+
+    #[test]
+    fn state_bins_from_raw_state() {
+        let stats = Stats {
+            q01: Some(vec![0.0, -2.0, 10.0]),
+            q99: Some(vec![1.0, 2.0, 20.0]),
+            ..Default::default()
+        };
+        let raw = [0.5f32, 2.0, 30.0];
+        let via_f32 = discretize_state(
+            &crate::preprocess::norm_stats::normalize_quantile(&stats, &raw).unwrap(),
+        );
+        let bins = pi05_state_bins(&stats, &raw, QuantileEps::Openpi, None).unwrap();
+        assert_eq!(bins, via_f32);
+        // 0.5 of the way is bin 127 (openpi's +1e-6 makes it a hair below the 0 edge), 2.0 is
+        // just under q99 -> 255, 30.0 is far beyond q99 -> 255.
+        assert_eq!(bins, vec![127, 255, 255]);
+        let lerobot = pi05_state_bins(&stats, &raw, QuantileEps::LeRobot(1e-8), Some(5)).unwrap();
+        assert_eq!(lerobot, vec![128, 255, 255, 128, 128]);
+        assert!(pi05_state_bins(&stats, &[0.0; 4], QuantileEps::Openpi, None).is_err());
     }
 
     #[test]

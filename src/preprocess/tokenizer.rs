@@ -12,6 +12,7 @@ use tokenizers::pre_tokenizers::metaspace::{Metaspace, PrependScheme};
 use tokenizers::{AddedToken, DecoderWrapper, Tokenizer};
 
 use super::error::PreprocessError;
+use super::prompt::{clean_task, pi05_prompt_segments, PromptFormat};
 
 /// The BOS token as PaliGemma's `tokenizer.json` (and the demo tokenizer) spell it.
 pub const BOS_TOKEN: &str = "<bos>";
@@ -112,6 +113,20 @@ impl PromptTokenizer {
             )));
         }
         Ok(ids)
+    }
+
+    /// The pi0.5 prompt's tokens exactly as the chosen reference builds them (see
+    /// [`pi05_prompt_segments`]).
+    pub fn encode_pi05(
+        &self,
+        task: &str,
+        state_bins: Option<&[i32]>,
+        format: PromptFormat,
+    ) -> Result<Vec<u32>, PreprocessError> {
+        if clean_task(task).trim().is_empty() {
+            return Err(PreprocessError::new("prompt task is empty".to_string()));
+        }
+        self.encode_segments(&pi05_prompt_segments(task, state_bins, format))
     }
 
     /// Text of `ids`, special tokens skipped (for logs and tests).
@@ -353,6 +368,21 @@ mod tests {
         let newline = tok.inner().token_to_id("\n").unwrap();
         assert_eq!(ids[..task.len()], task[..]);
         assert_eq!(ids[task.len()..], [newline]);
+    }
+
+    #[test]
+    fn encode_pi05_matches_segments_and_rejects_empty_task() {
+        let tok = demo(200);
+        let bins = [0, 17, 255];
+        let a = tok
+            .encode_pi05("wipe_table", Some(&bins), PromptFormat::Openpi)
+            .unwrap();
+        let b = tok.encode(&pi05_prompt("wipe_table", Some(&bins))).unwrap();
+        assert_eq!(a, b);
+        let e = tok
+            .encode_pi05(" _ \n", Some(&bins), PromptFormat::Openpi)
+            .unwrap_err();
+        assert!(e.to_string().contains("task is empty"), "{e}");
     }
 
     #[test]
