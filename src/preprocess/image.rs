@@ -4,7 +4,11 @@
 use std::io::Cursor;
 
 use image::imageops::FilterType;
-use image::{ImageFormat, ImageReader, Limits, RgbImage};
+use image::{ImageFormat, ImageReader, Limits};
+
+/// Re-exported so callers can name it as `preprocess::image::RgbImage`, where a bare `image::`
+/// path would be ambiguous between this module and the crate.
+pub use ::image::RgbImage;
 
 use super::error::PreprocessError;
 use crate::engine::ImageData;
