@@ -6,6 +6,7 @@
 //! - [`preprocess`]: images, prompts, tokenizer, normalisation stats, robot presets;
 //! - [`model`]: pure tensor code (SigLIP, Gemma, the two-expert pi0.5, action heads).
 
+pub mod bench;
 pub mod engine;
 pub mod model;
 pub mod preprocess;

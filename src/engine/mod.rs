@@ -317,9 +317,10 @@ impl Engine {
                 .ok_or_else(|| {
                     EngineError::internal("state stats missing (checked at load)".to_string())
                 })?;
-            let norm = norm_stats::normalize_quantile_with(stats, &obs.state, self.quantile_eps)
-                .map_err(|e| EngineError::invalid(e.to_string()))?;
-            Some(prompt::discretize_state_padded(&norm, self.state_pad_to))
+            Some(
+                prompt::pi05_state_bins(stats, &obs.state, self.quantile_eps, self.state_pad_to)
+                    .map_err(|e| EngineError::invalid(e.to_string()))?,
+            )
         } else {
             None
         };

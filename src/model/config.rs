@@ -233,13 +233,13 @@ impl Pi05Config {
             }
         }
         let v = &self.vision;
-        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+        if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             return Err("vision: image_size must be a multiple of patch_size".into());
         }
-        if v.num_attention_heads == 0 || v.hidden_size % v.num_attention_heads != 0 {
+        if v.num_attention_heads == 0 || !v.hidden_size.is_multiple_of(v.num_attention_heads) {
             return Err("vision: hidden_size must be a multiple of num_attention_heads".into());
         }
-        if self.expert.width % 2 != 0 {
+        if !self.expert.width.is_multiple_of(2) {
             return Err("expert width must be even (sin/cos time embedding)".into());
         }
         if self.action_dim == 0 || self.action_horizon == 0 {

@@ -147,16 +147,15 @@ impl Pi05Backbone {
         let mut gather = Vec::with_capacity(b * p);
         let mut bias = Vec::with_capacity(b * p);
         let (mut img_at, mut tok_at) = (0usize, n_img * patches);
-        for i in 0..b {
-            let n_i = inp.images_per_obs[i] * patches;
+        for ((&n_cams, toks), &valid) in inp.images_per_obs.iter().zip(inp.tokens).zip(&valid_len) {
+            let n_i = n_cams * patches;
             gather.extend((img_at..img_at + n_i).map(|r| r as u32));
             img_at += n_i;
-            let t_i = inp.tokens[i].len();
-            gather.extend((tok_at..tok_at + t_i).map(|r| r as u32));
-            tok_at += t_i;
-            gather.extend(std::iter::repeat_n(pad_row, p - valid_len[i]));
-            bias.extend(std::iter::repeat_n(0f32, valid_len[i]));
-            bias.extend(std::iter::repeat_n(MASKED_LOGIT, p - valid_len[i]));
+            gather.extend((tok_at..tok_at + toks.len()).map(|r| r as u32));
+            tok_at += toks.len();
+            gather.extend(std::iter::repeat_n(pad_row, p - valid));
+            bias.extend(std::iter::repeat_n(0f32, valid));
+            bias.extend(std::iter::repeat_n(MASKED_LOGIT, p - valid));
         }
         let idx = Tensor::from_vec(gather, b * p, &self.device)?;
         let mut x = pool.index_select(&idx, 0)?.reshape((b, p, w))?;

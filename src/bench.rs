@@ -1,0 +1,209 @@
+//! The engine benchmark: backbone-only, flow (10 steps) and cIMLE (1 step) on one model in one
+//! process, at several batch sizes, printed one figure per line so runs can be compared.
+//!
+//! Inputs are tensors already at the model's resolution in [-1, 1] (decoding and resizing are
+//! excluded, as in `shared/reference/bench-configs.md`). For `small-droid`: exterior and wrist
+//! cameras present, the third slot empty (never computed), 40 valid prompt tokens of 200.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::engine::demo::random_weights;
+use crate::engine::CheckpointConfig;
+use crate::model::weights::Checkpoint;
+use crate::model::{
+    ActionExpert, ActionHead, CimleHead, CimleOutput, FlowHead, Pi05Backbone, Pi05Config,
+    PrefixInputs,
+};
+
+pub struct BenchOptions {
+    pub batches: Vec<usize>,
+    pub iters: usize,
+    pub warmup: usize,
+    /// Present cameras per observation and valid prompt tokens (small-droid: 2 and 40).
+    pub cameras: usize,
+    pub tokens: usize,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            batches: vec![1, 8],
+            iters: 10,
+            warmup: 2,
+            cameras: 2,
+            tokens: 40,
+        }
+    }
+}
+
+struct BenchModel {
+    name: String,
+    backbone: Pi05Backbone,
+    flow: FlowHead,
+    cimle: CimleHead,
+}
+
+fn load_model(config: &str) -> Result<BenchModel> {
+    let (dev, dtype) = if cfg!(feature = "cuda") {
+        (Device::new_cuda(0)?, DType::BF16)
+    } else {
+        (Device::Cpu, DType::F32)
+    };
+    let path = Path::new(config);
+    let (backbone, e1, e2) = if path.is_dir() {
+        let ck = CheckpointConfig::load(path)?;
+        let cfg = ck.model.resolve()?;
+        let file = Checkpoint::open(&path.join(&ck.weights), &cfg, None)?;
+        (
+            file.backbone(&cfg, dtype, &dev)?,
+            file.expert(&cfg, dtype, &dev)?,
+            file.expert(&cfg, dtype, &dev)?,
+        )
+    } else {
+        let cfg = match config {
+            "demo" => crate::engine::demo::demo_config(),
+            other => Pi05Config::preset(other)
+                .with_context(|| format!("unknown benchmark config `{other}`"))?,
+        };
+        // Random weights of the configuration's shape: speed does not depend on their values.
+        let vb = VarBuilder::from_tensors(random_weights(&cfg, 0)?, dtype, &dev);
+        (
+            Pi05Backbone::new(&cfg, vb.clone())?,
+            ActionExpert::new(&cfg, vb.clone())?,
+            ActionExpert::new(&cfg, vb)?,
+        )
+    };
+    Ok(BenchModel {
+        name: config.to_string(),
+        backbone,
+        flow: FlowHead::new("flow", e1, 10, 50)?,
+        cimle: CimleHead::new("cimle", e2, CimleOutput::Residual)?,
+    })
+}
+
+/// Median and 99th percentile (nearest rank) of `samples`, in seconds.
+pub fn median_p99(samples: &mut [f64]) -> (f64, f64) {
+    samples.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let n = samples.len();
+    let med = if n % 2 == 1 {
+        samples[n / 2]
+    } else {
+        (samples[n / 2 - 1] + samples[n / 2]) / 2.0
+    };
+    let rank = ((0.99 * n as f64).ceil() as usize).clamp(1, n);
+    (med, samples[rank - 1])
+}
+
+fn time<F: FnMut() -> Result<()>>(opts: &BenchOptions, mut f: F) -> Result<(f64, f64)> {
+    for _ in 0..opts.warmup {
+        f()?;
+    }
+    let mut s = Vec::with_capacity(opts.iters);
+    for _ in 0..opts.iters {
+        let t = Instant::now();
+        f()?;
+        s.push(t.elapsed().as_secs_f64());
+    }
+    Ok(median_p99(&mut s))
+}
+
+/// Run the benchmark and print one `key=value` line per figure.
+pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
+    let m = load_model(config)?;
+    let cfg = m.backbone.config().clone();
+    let dev = m.backbone.device().clone();
+    let s = cfg.vision.image_size;
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    println!(
+        "# imle-vla bench config={} device={} cameras={} tokens={} horizon={h} threads={}",
+        m.name,
+        if dev.is_cpu() { "cpu" } else { "cuda" },
+        opts.cameras,
+        opts.tokens,
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    );
+    for &b in &opts.batches {
+        let n_img = b * opts.cameras;
+        let images = ((Tensor::rand(0f32, 1.0, (n_img.max(1), 3, s, s), &dev)? * 2.0)? - 1.0)?;
+        let images = images.narrow(0, 0, n_img.max(1))?;
+        let per_obs = vec![opts.cameras; b];
+        let tokens: Vec<Vec<u32>> = (0..b)
+            .map(|i| {
+                (0..opts.tokens)
+                    .map(|j| ((i * 131 + j * 7 + 2) % cfg.vocab_size) as u32)
+                    .collect()
+            })
+            .collect();
+        let inp = PrefixInputs {
+            images: (n_img > 0).then_some(&images),
+            images_per_obs: &per_obs,
+            tokens: &tokens,
+        };
+        let noise = Tensor::randn(0f32, 1.0, (b, h, d), &dev)?.to_dtype(m.backbone.dtype())?;
+
+        let (bb_med, bb_p99) = time(opts, || {
+            m.backbone.prefix(&inp, false)?;
+            Ok(())
+        })?;
+        let prefix = m.backbone.prefix(&inp, false)?;
+        let ctx = m.flow.expert().suffix_context(&prefix.cache, 1)?;
+        let cond = m.flow.expert().condition(&[1.0])?;
+        let (step_med, _) = time(opts, || {
+            m.flow.expert().velocity(&ctx, &noise, &cond)?;
+            Ok(())
+        })?;
+        let mut head_times = Vec::new();
+        for (name, head) in [
+            ("flow10", &m.flow as &dyn ActionHead),
+            ("cimle", &m.cimle as &dyn ActionHead),
+        ] {
+            let (med, p99) = time(opts, || {
+                let p = m.backbone.prefix(&inp, false)?;
+                let c = head.expert().suffix_context(&p.cache, 1)?;
+                head.sample(&c, &noise, None)?
+                    .to_dtype(DType::F32)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?;
+                Ok(())
+            })?;
+            head_times.push(med);
+            println!(
+                "bench config={} batch={b} head={name} median_ms={:.3} p99_ms={:.3} hz={:.3} actions_per_s={:.1}",
+                m.name,
+                med * 1e3,
+                p99 * 1e3,
+                1.0 / med,
+                (b * h) as f64 / med
+            );
+        }
+        println!(
+            "bench config={} batch={b} head=backbone median_ms={:.3} p99_ms={:.3} hz={:.3}",
+            m.name,
+            bb_med * 1e3,
+            bb_p99 * 1e3,
+            1.0 / bb_med
+        );
+        println!(
+            "bench config={} batch={b} head=expert_step median_ms={:.3}",
+            m.name,
+            step_med * 1e3
+        );
+        let ratio = head_times[0] / head_times[1];
+        let bound = (bb_med + 10.0 * step_med) / (bb_med + step_med);
+        println!(
+            "bench config={} batch={b} cimle_over_flow10_hz={:.3} bound={:.3} ratio_over_bound={:.3}",
+            m.name,
+            ratio,
+            bound,
+            ratio / bound
+        );
+    }
+    Ok(())
+}
