@@ -6,6 +6,9 @@
 //! - [`preprocess`]: images, prompts, tokenizer, normalisation stats, robot presets;
 //! - [`model`]: pure tensor code (SigLIP, Gemma, the two-expert pi0.5, action heads).
 
+#[cfg(feature = "mkl")]
+extern crate intel_mkl_src;
+
 pub mod bench;
 pub mod engine;
 pub mod model;

@@ -77,6 +77,21 @@ impl RotaryTable {
 /// Half-split rotation: `[x1*c - x2*s, x2*c + x1*s]`, i.e. `x*cos + rotate_half(x)*sin` with
 /// `cos = [c, c]`. `x` is `[B, heads, T, head_dim]`.
 pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    // candle-nn's fused kernel (no backward pass) when no gradient is wanted.
+    if !x.track_op() && x.is_contiguous() {
+        let (b, _, t, _) = x.dims4()?;
+        let (cb, _, ct, half) = cos.dims4()?;
+        if ct == t && (cb == b || cb == 1) {
+            let shape = if cb == 1 {
+                vec![t, half]
+            } else {
+                vec![b, t, half]
+            };
+            let c = cos.contiguous()?.reshape(shape.clone())?;
+            let s = sin.contiguous()?.reshape(shape)?;
+            return candle_nn::rotary_emb::rope(x, &c, &s);
+        }
+    }
     let half = x.dim(D::Minus1)? / 2;
     let x1 = x.narrow(D::Minus1, 0, half)?;
     let x2 = x.narrow(D::Minus1, half, half)?;
@@ -119,7 +134,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: Bias, scale: f64) -> 
             .broadcast_add(m)?
             .reshape((b, hkv, n_rep * t, s))?,
     };
-    let probs = candle_nn::ops::softmax_last_dim(&logits)?.to_dtype(v.dtype())?;
+    let probs = super::kernels::softmax_last_dim(&logits)?.to_dtype(v.dtype())?;
     let out = probs.matmul(v)?; // [B, Hkv, n_rep*T, hd]
     out.reshape((b, hq, t, hd))?
         .transpose(1, 2)?
@@ -216,7 +231,7 @@ pub fn attention_with_prefix(
             .reshape((r, hkv, nq, p))?
     };
     let ls = (qg.matmul(&k_s.t()?)? * scale)?.to_dtype(DType::F32)?;
-    let probs = candle_nn::ops::softmax_last_dim(&Tensor::cat(&[lp, ls], D::Minus1)?)?
+    let probs = super::kernels::softmax_last_dim(&Tensor::cat(&[lp, ls], D::Minus1)?)?
         .to_dtype(v_s.dtype())?;
     let pp = probs.narrow(D::Minus1, 0, p)?.contiguous()?;
     let ps = probs.narrow(D::Minus1, p, ts)?.contiguous()?;

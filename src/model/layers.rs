@@ -56,14 +56,7 @@ impl Module for Linear {
     }
 }
 
-/// `x * rsqrt(mean(x^2) + eps)` over the last dim, statistics in f32 (as Gemma does).
-pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
-    let dtype = x.dtype();
-    let xf = x.to_dtype(DType::F32)?;
-    let var = xf.sqr()?.mean_keepdim(D::Minus1)?;
-    let inv = (var + eps)?.sqrt()?.recip()?;
-    xf.broadcast_mul(&inv)?.to_dtype(dtype)
-}
+pub use super::kernels::rms_normalize;
 
 /// Gemma's RMSNorm with its learned weight: `normalize(x) * (1 + w)`.
 #[derive(Clone, Debug)]
@@ -157,8 +150,8 @@ impl GatedMlp {
 
 impl Module for GatedMlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        // candle's `gelu` is the tanh approximation (`gelu_pytorch_tanh`).
-        let h = (self.gate.forward(x)?.gelu()? * self.up.forward(x)?)?;
+        // `gelu_pytorch_tanh(gate) * up` in one pass.
+        let h = super::kernels::gelu_mul(&self.gate.forward(x)?, &self.up.forward(x)?)?;
         self.down.forward(&h)
     }
 }

@@ -5,6 +5,7 @@ pub mod attention;
 pub mod config;
 pub mod gemma;
 pub mod heads;
+pub mod kernels;
 pub mod layers;
 pub mod pi05;
 pub mod siglip;
