@@ -15,6 +15,8 @@ use rayon::prelude::*;
 /// Rows handed to one rayon task (keeps tasks large enough to amortise scheduling).
 const MIN_PAR_ELEMS: usize = 16 * 1024;
 
+// The coefficients are Cephes' as published; f32 rounds the last digits.
+#[allow(clippy::excessive_precision)]
 #[inline(always)]
 fn exp_approx(x: f32) -> f32 {
     // Cephes expf: 2^n * p(r) with r = x - n ln2 split in two parts for accuracy.
@@ -299,8 +301,8 @@ mod tests {
         let x = Var::from_tensor(&(Tensor::randn(0f32, 3.0, (7, 33), &dev).unwrap())).unwrap();
         let u = Var::from_tensor(&Tensor::randn(0f32, 1.0, (7, 33), &dev).unwrap()).unwrap();
         let w = Tensor::randn(0f32, 1.0, (7, 33), &dev).unwrap();
-        type Pair = (Tensor, Tensor);
-        let cases: Vec<(&str, Box<dyn Fn() -> Pair>)> = vec![
+        type Case<'a> = (&'a str, Box<dyn Fn() -> (Tensor, Tensor) + 'a>);
+        let cases: Vec<Case> = vec![
             (
                 "softmax",
                 Box::new(|| {
