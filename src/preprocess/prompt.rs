@@ -9,12 +9,16 @@
 //!
 //! openpi discretises the state at its own length (8 for DROID): `TokenizePrompt` runs before
 //! `PadStatesAndActions`. LeRobot's pi0.5 processor differs in two ways, both exposed here:
-//! - its first release (v0.4, Oct 2025) zero-padded the normalised state to `max_state_dim` (32)
-//!   before discretising, so the prompt carried 32 numbers (the padding as bin 128); the padding
-//!   was dropped in March 2026 and it now matches openpi. Use [`discretize_state_padded`].
+//! - LeRobot v0.4.x zero-padded the normalised state to `max_state_dim` (32) before
+//!   discretising, so the prompt carried 32 numbers (the padding as bin 128); v0.5.0 dropped the
+//!   padding and matches openpi. For checkpoints trained on v0.4.x use
+//!   [`discretize_state_padded`] or [`pi05_state_bins`] with `Some(32)`.
 //! - when the state is left out of the prompt (its MEM option) it writes
 //!   `"Task: {task};\nAction: "` in one piece, where openpi writes the task and a newline.
 //!   Use [`PromptFormat::LeRobot`].
+
+use super::error::PreprocessError;
+use super::norm_stats::{normalize_quantile_f64, QuantileEps, Stats};
 
 /// Number of state bins.
 pub const STATE_BINS: usize = 256;
@@ -37,11 +41,14 @@ pub enum PromptFormat {
 /// `-1`), anything at or above 1 - 1/128 gives 255; NaN gives 255 (NumPy sorts NaN last). That is
 /// why the result is signed.
 pub fn discretize_state(normalized: &[f32]) -> Vec<i32> {
-    normalized.iter().map(|&x| discretize_one(x as f64)).collect()
+    normalized
+        .iter()
+        .map(|&x| discretize_one(x as f64))
+        .collect()
 }
 
-/// [`discretize_state`] after zero-padding to `pad_to` values (if shorter), as LeRobot's first
-/// pi0.5 release did with `max_state_dim` (32). `None` is openpi's behaviour.
+/// [`discretize_state`] after zero-padding to `pad_to` values (if shorter), as LeRobot v0.4.x
+/// did with `max_state_dim` (32). `None` is openpi's (and LeRobot >= 0.5's) behaviour.
 pub fn discretize_state_padded(normalized: &[f32], pad_to: Option<usize>) -> Vec<i32> {
     let mut bins = discretize_state(normalized);
     if let Some(n) = pad_to {
@@ -52,6 +59,25 @@ pub fn discretize_state_padded(normalized: &[f32], pad_to: Option<usize>) -> Vec
     bins
 }
 
+/// Raw robot state to prompt bins in one step: quantile-normalise in f64 (as NumPy does with
+/// float64 stats) and discretise without an intermediate f32 rounding, then pad like
+/// [`discretize_state_padded`].
+pub fn pi05_state_bins(
+    stats: &Stats,
+    raw_state: &[f32],
+    eps: QuantileEps,
+    pad_to: Option<usize>,
+) -> Result<Vec<i32>, PreprocessError> {
+    let normalized = normalize_quantile_f64(stats, raw_state, eps)?;
+    let mut bins: Vec<i32> = normalized.into_iter().map(discretize_one).collect();
+    if let Some(n) = pad_to {
+        if bins.len() < n {
+            bins.resize(n, discretize_one(0.0));
+        }
+    }
+    Ok(bins)
+}
+
 /// One value through `digitize(x, edges) - 1` with edges `-1 + i/128`, i in 0..256. The edges
 /// are exact binary fractions and the comparison is done in f64 against them, so values right
 /// next to an edge land where NumPy puts them (no `floor((x + 1) * 128)` rounding).
@@ -59,9 +85,17 @@ pub(crate) fn discretize_one(x: f64) -> i32 {
     if x.is_nan() {
         return STATE_BINS as i32 - 1;
     }
-    // Number of edges <= x (NumPy's `side='right'` search), minus one.
-    let below = (0..STATE_BINS).partition_point(|&i| edge(i) <= x);
-    below as i32 - 1
+    // Number of edges <= x (NumPy's `side='right'` search), by bisection over the edge index.
+    let (mut lo, mut hi) = (0usize, STATE_BINS);
+    while lo < hi {
+        let mid = (lo + hi) / 2;
+        if edge(mid) <= x {
+            lo = mid + 1;
+        } else {
+            hi = mid;
+        }
+    }
+    lo as i32 - 1
 }
 
 fn edge(i: usize) -> f64 {
@@ -72,8 +106,9 @@ fn edge(i: usize) -> f64 {
 pub fn clean_task(task: &str) -> String {
     // Python's isspace() also counts the ASCII separators U+001C..U+001F, which Rust's
     // `char::is_whitespace` does not.
-    let trimmed = task.trim_matches(|c: char| c.is_whitespace() || ('\u{1c}'..='\u{1f}').contains(&c));
-    trimmed.replace('_', " ").replace('\n', " ")
+    let trimmed =
+        task.trim_matches(|c: char| c.is_whitespace() || ('\u{1c}'..='\u{1f}').contains(&c));
+    trimmed.replace(['_', '\n'], " ")
 }
 
 /// The pi0.5 prompt as one string, openpi layout. With state this is exactly the text openpi
@@ -94,7 +129,10 @@ pub fn pi05_prompt_segments(
     match (state_bins, format) {
         (Some(bins), _) => {
             let state: Vec<String> = bins.iter().map(|b| b.to_string()).collect();
-            vec![format!("Task: {cleaned}, State: {};\nAction: ", state.join(" "))]
+            vec![format!(
+                "Task: {cleaned}, State: {};\nAction: ",
+                state.join(" ")
+            )]
         }
         (None, PromptFormat::Openpi) => vec![cleaned, "\n".to_string()],
         (None, PromptFormat::LeRobot) => vec![format!("Task: {cleaned};\nAction: ")],
@@ -125,7 +163,10 @@ mod tests {
         for (x, want) in cases {
             assert_eq!(discretize_state(&[x]), vec![want], "x = {x}");
         }
-        assert_eq!(discretize_state(&[-7.0, f32::NAN, f32::INFINITY, f32::NEG_INFINITY]), vec![-1, 255, 255, -1]);
+        assert_eq!(
+            discretize_state(&[-7.0, f32::NAN, f32::INFINITY, f32::NEG_INFINITY]),
+            vec![-1, 255, 255, -1]
+        );
     }
 
     #[test]
@@ -145,6 +186,27 @@ mod tests {
         assert_eq!(b, vec![0, 192, 128, 128]);
         assert_eq!(discretize_state_padded(&[-1.0, 0.5], None), vec![0, 192]);
         assert_eq!(discretize_state_padded(&[0.1; 5], Some(3)).len(), 5);
+    }
+
+    #[test]
+    fn state_bins_from_raw_state() {
+        let stats = Stats {
+            q01: Some(vec![0.0, -2.0, 10.0]),
+            q99: Some(vec![1.0, 2.0, 20.0]),
+            ..Default::default()
+        };
+        let raw = [0.5f32, 2.0, 30.0];
+        let via_f32 = discretize_state(
+            &crate::preprocess::norm_stats::normalize_quantile(&stats, &raw).unwrap(),
+        );
+        let bins = pi05_state_bins(&stats, &raw, QuantileEps::Openpi, None).unwrap();
+        assert_eq!(bins, via_f32);
+        // 0.5 of the way is bin 127 (openpi's +1e-6 makes it a hair below the 0 edge), 2.0 is
+        // just under q99 -> 255, 30.0 is far beyond q99 -> 255.
+        assert_eq!(bins, vec![127, 255, 255]);
+        let lerobot = pi05_state_bins(&stats, &raw, QuantileEps::LeRobot(1e-8), Some(5)).unwrap();
+        assert_eq!(lerobot, vec![128, 255, 255, 128, 128]);
+        assert!(pi05_state_bins(&stats, &[0.0; 4], QuantileEps::Openpi, None).is_err());
     }
 
     #[test]
