@@ -138,6 +138,13 @@ impl Engine {
             .tokenizer
             .clone()
             .unwrap_or_else(|| dir.join(&ck.tokenizer));
+        if !tok_path.is_file() {
+            bail!(
+                "no tokenizer at {}: put PaliGemma's tokenizer.json beside the weights (LeRobot and \
+                 openpi checkpoints do not ship it) or pass --tokenizer",
+                tok_path.display()
+            );
+        }
         let tokenizer = PromptTokenizer::from_file(&tok_path, ck.max_token_len)
             .map_err(|e| anyhow::anyhow!("tokenizer {}: {e}", tok_path.display()))?;
         if tokenizer.vocab_size() > cfg.vocab_size {
