@@ -114,5 +114,13 @@ pub fn write_demo_checkpoint(dir: &Path) -> Result<()> {
         state_pad_to: None,
         prompt_style: PromptStyle::Openpi,
     }
-    .save(dir)
+    .save(dir)?;
+    // Readable by every user (the files may be baked into an image and served by another user).
+    #[cfg(unix)]
+    for entry in std::fs::read_dir(dir)? {
+        use std::os::unix::fs::PermissionsExt;
+        let path = entry?.path();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o644))?;
+    }
+    Ok(())
 }

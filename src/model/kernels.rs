@@ -70,29 +70,66 @@ macro_rules! multiversion {
     };
 }
 
+/// Lanes of the manual reductions: f32 sums may not be reordered by the compiler, so eight
+/// independent accumulators are what lets the loops vectorise.
+const LANES: usize = 8;
+
+#[inline(always)]
+fn lane_max(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..LANES {
+            acc[i] = acc[i].max(c[i]);
+        }
+    }
+    let mut m = acc.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for &x in rest {
+        m = m.max(x);
+    }
+    m
+}
+
+#[inline(always)]
+fn lane_sum(v: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..LANES {
+            acc[i] += c[i];
+        }
+    }
+    acc.iter().sum::<f32>() + rest.iter().sum::<f32>()
+}
+
+#[inline(always)]
+fn lane_sum_sq(v: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..LANES {
+            acc[i] += c[i] * c[i];
+        }
+    }
+    acc.iter().sum::<f32>() + rest.iter().map(|x| x * x).sum::<f32>()
+}
+
 multiversion!(softmax_row, (src: &[f32], dst: &mut [f32]), {
-    let mut max = f32::NEG_INFINITY;
-    for &v in src {
-        max = max.max(v);
-    }
-    let mut sum = 0f32;
+    let max = lane_max(src);
     for (d, &v) in dst.iter_mut().zip(src) {
-        let e = exp_approx(v - max);
-        *d = e;
-        sum += e;
+        *d = exp_approx(v - max);
     }
-    let inv = 1.0 / sum;
+    let inv = 1.0 / lane_sum(dst);
     for d in dst.iter_mut() {
         *d *= inv;
     }
 });
 
 multiversion!(rms_row, (src: &[f32], dst: &mut [f32], eps: f32), {
-    let mut ss = 0f32;
-    for &v in src {
-        ss += v * v;
-    }
-    let inv = 1.0 / (ss / src.len() as f32 + eps).sqrt();
+    let inv = 1.0 / (lane_sum_sq(src) / src.len() as f32 + eps).sqrt();
     for (d, &v) in dst.iter_mut().zip(src) {
         *d = v * inv;
     }
