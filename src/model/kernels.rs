@@ -141,6 +141,12 @@ multiversion!(gelu_mul_chunk, (g: &[f32], u: &[f32], dst: &mut [f32]), {
     }
 });
 
+multiversion!(gelu_chunk, (g: &[f32], dst: &mut [f32]), {
+    for (d, &a) in dst.iter_mut().zip(g) {
+        *d = gelu_tanh(a);
+    }
+});
+
 fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(d) => d,
@@ -278,16 +284,48 @@ impl CustomOp2 for GeluMul {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        // gelu(g) = 0.5 g (1 + tanh(y)), y = c (g + a g^3);
-        // gelu'(g) = 0.5 (1 + t) + 0.5 g (1 - t^2) c (1 + 3 a g^2)
-        let (c, a) = (0.797_884_560_802_865_4f64, 0.044_715f64);
-        let g2 = g.sqr()?;
-        let y = ((g * ((&g2 * a)? + 1.0)?)? * c)?;
-        let t = y.tanh()?;
-        let gelu = ((g * (&t + 1.0)?)? * 0.5)?;
-        let dt = ((t.sqr()?.neg()? + 1.0)? * ((&g2 * (3.0 * a))? + 1.0)?)?;
-        let dgelu = (((&t + 1.0)? * 0.5)? + ((g * dt)? * (0.5 * c))?)?;
-        Ok((Some((grad * u)?.mul(&dgelu)?), Some((grad * gelu)?)))
+        Ok((
+            Some((grad * u)?.mul(&gelu_tanh_grad(g)?)?),
+            Some((grad * g.gelu()?)?),
+        ))
+    }
+}
+
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "imle-gelu-tanh"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = contiguous_f32(s, l, "gelu")?;
+        let mut out = vec![0f32; g.len()];
+        out.par_chunks_mut(MIN_PAR_ELEMS)
+            .zip(g.par_chunks(MIN_PAR_ELEMS))
+            .for_each(|(o, a)| gelu_chunk(a, o));
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+    fn bwd(&self, g: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some((grad * gelu_tanh_grad(g)?)?))
+    }
+}
+
+/// `d gelu_tanh / dg` with ordinary ops:
+/// `0.5 (1 + t) + 0.5 g (1 - t^2) c (1 + 3 a g^2)`, `t = tanh(c (g + a g^3))`.
+fn gelu_tanh_grad(g: &Tensor) -> Result<Tensor> {
+    let (c, a) = (0.797_884_560_802_865_4f64, 0.044_715f64);
+    let g2 = g.sqr()?;
+    let t = ((g * ((&g2 * a)? + 1.0)?)? * c)?.tanh()?;
+    let dt = ((t.sqr()?.neg()? + 1.0)? * ((&g2 * (3.0 * a))? + 1.0)?)?;
+    ((&t + 1.0)? * 0.5)? + ((g * dt)? * (0.5 * c))?
+}
+
+/// `gelu_pytorch_tanh(x)` (SigLIP's MLP activation).
+pub fn gelu(x: &Tensor) -> Result<Tensor> {
+    if fast_path(x) {
+        x.contiguous()?.apply_op1(Gelu)
+    } else {
+        x.gelu()
     }
 }
 
@@ -386,5 +424,20 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn gelu_matches_candle_forward_and_backward() {
+        let x =
+            Var::from_tensor(&Tensor::randn(0f32, 3.0, (5, 40), &Device::Cpu).unwrap()).unwrap();
+        let d = max_abs(&gelu(&x).unwrap(), &x.gelu().unwrap());
+        assert!(d < 2e-6, "gelu differs by {d}");
+        let ga = gelu(&x).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = x.gelu().unwrap().sum_all().unwrap().backward().unwrap();
+        let d = max_abs(
+            ga.get(x.as_tensor()).unwrap(),
+            gb.get(x.as_tensor()).unwrap(),
+        );
+        assert!(d < 1e-4, "gelu gradient differs by {d}");
     }
 }

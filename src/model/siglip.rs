@@ -5,6 +5,7 @@ use candle_nn::{LayerNorm, LayerNormConfig, VarBuilder};
 
 use super::attention::{attention, split_heads, Bias};
 use super::config::SiglipConfig;
+use super::kernels::gelu;
 use super::layers::Linear;
 
 struct SiglipLayer {
@@ -47,7 +48,7 @@ impl SiglipLayer {
         let x = (x + self.o.forward(&a)?)?;
         let h = self
             .fc2
-            .forward(&self.fc1.forward(&self.ln2.forward(&x)?)?.gelu()?)?;
+            .forward(&gelu(&self.fc1.forward(&self.ln2.forward(&x)?)?)?)?;
         x + h
     }
 }
