@@ -1,0 +1,260 @@
+//! The HTTP transport (axum): liveness, readiness, Prometheus metrics, metadata, and a JSON
+//! inference endpoint for curl and scripts that goes through the same validation and batcher.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use base64::Engine as _;
+use serde::{Deserialize, Serialize};
+
+use super::error::ServeError;
+use super::metrics::Transport;
+use super::model::PolicyModel;
+use super::pb;
+use super::pipeline::{self, AppState};
+
+pub fn router<M: PolicyModel>(state: Arc<AppState<M>>) -> Router {
+    // Base64 inflates by 4/3; JSON adds a little.
+    let body_limit = state.max_message_bytes() / 3 * 4 + 64 * 1024;
+    Router::new()
+        .route("/healthz", get(healthz::<M>))
+        .route("/readyz", get(readyz::<M>))
+        .route("/metrics", get(metrics::<M>))
+        .route("/v1/metadata", get(metadata::<M>))
+        .route("/v1/infer", post(infer::<M>))
+        .layer(DefaultBodyLimit::max(body_limit))
+        .with_state(state)
+}
+
+fn auth_header(headers: &HeaderMap) -> Option<&[u8]> {
+    headers.get(header::AUTHORIZATION).map(|v| v.as_bytes())
+}
+
+fn unauthorized() -> Response {
+    error_response(&ServeError::new(
+        tonic::Code::Unauthenticated,
+        "missing or wrong API key (Authorization: Bearer <key>)",
+    ))
+}
+
+async fn healthz<M: PolicyModel>(
+    State(state): State<Arc<AppState<M>>>,
+    headers: HeaderMap,
+) -> Response {
+    if !state.auth.check_health(auth_header(&headers)) {
+        return unauthorized();
+    }
+    "OK\n".into_response()
+}
+
+async fn readyz<M: PolicyModel>(
+    State(state): State<Arc<AppState<M>>>,
+    headers: HeaderMap,
+) -> Response {
+    if !state.auth.check_health(auth_header(&headers)) {
+        return unauthorized();
+    }
+    if state.is_ready() {
+        "ready\n".into_response()
+    } else if state.is_warm() {
+        (StatusCode::SERVICE_UNAVAILABLE, "draining\n").into_response()
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, "loading\n").into_response()
+    }
+}
+
+async fn metrics<M: PolicyModel>(
+    State(state): State<Arc<AppState<M>>>,
+    headers: HeaderMap,
+) -> Response {
+    if !state.auth.check_health(auth_header(&headers)) {
+        return unauthorized();
+    }
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        state.metrics.render(),
+    )
+        .into_response()
+}
+
+async fn metadata<M: PolicyModel>(
+    State(state): State<Arc<AppState<M>>>,
+    headers: HeaderMap,
+) -> Response {
+    if !state.auth.check(auth_header(&headers)) {
+        return unauthorized();
+    }
+    Json(state.metadata_pb()).into_response()
+}
+
+/// One camera view in JSON: raw HWC uint8 RGB (`height`, `width`, base64 `data`) or base64
+/// JPEG/PNG in `encoded`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JsonImage {
+    pub height: Option<u32>,
+    pub width: Option<u32>,
+    pub data: Option<String>,
+    pub encoded: Option<String>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JsonRequest {
+    #[serde(default)]
+    pub request_id: String,
+    #[serde(default)]
+    pub images: HashMap<String, JsonImage>,
+    #[serde(default)]
+    pub state: Vec<f32>,
+    #[serde(default)]
+    pub prompt: String,
+    #[serde(default)]
+    pub head: String,
+    pub flow_steps: Option<u32>,
+    pub seed: Option<u64>,
+    pub initial_noise: Option<Vec<f32>>,
+    #[serde(default)]
+    pub deadline_ms: u32,
+}
+
+#[derive(Debug, Serialize)]
+pub struct JsonTimings {
+    pub queue_ms: f64,
+    pub backbone_ms: f64,
+    pub head_ms: f64,
+    pub total_ms: f64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct JsonResponse {
+    pub request_id: String,
+    /// `[horizon][action_dim]`.
+    pub actions: Vec<Vec<f32>>,
+    pub horizon: usize,
+    pub action_dim: usize,
+    pub head: String,
+    pub batch_size: usize,
+    pub model_id: String,
+    pub timings: JsonTimings,
+}
+
+fn b64(field: &str, s: &str) -> Result<Vec<u8>, ServeError> {
+    base64::engine::general_purpose::STANDARD
+        .decode(s)
+        .map_err(|e| ServeError::invalid(format!("{field} is not valid base64: {e}")))
+}
+
+/// JSON -> the wire request the gRPC path uses, so validation is shared.
+pub fn to_request(j: JsonRequest) -> Result<pb::InferRequest, ServeError> {
+    if j.seed.is_some() && j.initial_noise.is_some() {
+        return Err(ServeError::invalid(
+            "give either seed or initial_noise, not both",
+        ));
+    }
+    let mut images = HashMap::new();
+    for (name, img) in j.images {
+        let data = match (img.encoded, img.data) {
+            (Some(enc), None) if img.height.is_none() && img.width.is_none() => {
+                pb::image::Data::Encoded(b64(&format!("images.{name}.encoded"), &enc)?)
+            }
+            (None, Some(raw)) => pb::image::Data::Raw(pb::RawImage {
+                height: img.height.ok_or_else(|| {
+                    ServeError::invalid(format!("images.{name}: raw data needs height"))
+                })?,
+                width: img.width.ok_or_else(|| {
+                    ServeError::invalid(format!("images.{name}: raw data needs width"))
+                })?,
+                data: b64(&format!("images.{name}.data"), &raw)?,
+            }),
+            _ => {
+                return Err(ServeError::invalid(format!(
+                    "images.{name} must have either `encoded` or `height`+`width`+`data`"
+                )))
+            }
+        };
+        images.insert(name, pb::Image { data: Some(data) });
+    }
+    let noise = match (j.seed, j.initial_noise) {
+        (Some(s), _) => Some(pb::infer_request::Noise::Seed(s)),
+        (None, Some(values)) => Some(pb::infer_request::Noise::InitialNoise(pb::NoiseChunk {
+            values,
+        })),
+        (None, None) => None,
+    };
+    Ok(pb::InferRequest {
+        request_id: j.request_id,
+        images,
+        state: j.state,
+        prompt: j.prompt,
+        head: j.head,
+        flow_steps: j.flow_steps,
+        noise,
+        deadline_ms: j.deadline_ms,
+    })
+}
+
+fn error_response(e: &ServeError) -> Response {
+    let status = StatusCode::from_u16(e.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+    let body = serde_json::json!({ "error": { "code": e.code_name(), "message": e.message } });
+    (status, Json(body)).into_response()
+}
+
+async fn infer<M: PolicyModel>(
+    State(state): State<Arc<AppState<M>>>,
+    headers: HeaderMap,
+    body: Bytes,
+) -> Response {
+    let received = Instant::now();
+    if !state.auth.check(auth_header(&headers)) {
+        return unauthorized();
+    }
+    let parsed = serde_json::from_slice::<JsonRequest>(&body)
+        .map_err(|e| {
+            ServeError::invalid(format!("request body is not valid JSON for /v1/infer: {e}"))
+        })
+        .and_then(to_request);
+    let req = match parsed {
+        Ok(r) => r,
+        Err(e) => {
+            state.metrics.request_finished(
+                &state.model.metadata().default_head,
+                Transport::Http,
+                e.code_name(),
+                received.elapsed(),
+            );
+            return error_response(&e);
+        }
+    };
+    let answer = pipeline::infer(&state, req, Transport::Http, received, None).await;
+    match answer.result {
+        Ok(r) => {
+            let t = answer.timings;
+            let dim = r.action_dim.max(1);
+            Json(JsonResponse {
+                request_id: answer.request_id,
+                actions: r.actions.chunks(dim).map(<[f32]>::to_vec).collect(),
+                horizon: r.horizon,
+                action_dim: r.action_dim,
+                head: r.head,
+                batch_size: r.batch_size,
+                model_id: state.model.metadata().model_id.clone(),
+                timings: JsonTimings {
+                    queue_ms: t.queue_s * 1e3,
+                    backbone_ms: t.backbone_s * 1e3,
+                    head_ms: t.head_s * 1e3,
+                    total_ms: t.total_s * 1e3,
+                },
+            })
+            .into_response()
+        }
+        Err(e) => error_response(&e),
+    }
+}

@@ -1,0 +1,260 @@
+//! Load generator: N simulated robots, each with its own gRPC connection and `Infer` stream,
+//! sending one request at a time (closed loop, like a robot waiting for its next chunk).
+//! Reports aggregate inference Hz, client-side p50/p99 latency and the mean batch size.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use tokio_stream::wrappers::ReceiverStream;
+
+use super::model::PolicyModel;
+use super::pb;
+use super::pb::policy_service_client::PolicyServiceClient;
+use super::{start, BatcherConfig, ServeConfig};
+
+#[derive(Clone, Debug)]
+pub struct LoadConfig {
+    pub robots: usize,
+    pub duration: Duration,
+    /// Requests per robot before measuring (connection set-up, first batches).
+    pub warmup_requests: usize,
+    pub head: String,
+    pub flow_steps: Option<u32>,
+}
+
+#[derive(Clone, Debug)]
+pub struct LoadReport {
+    pub robots: usize,
+    pub requests: usize,
+    pub errors: usize,
+    pub elapsed: Duration,
+    pub hz: f64,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    /// Requests per backbone pass, estimated from the responses' batch sizes (a batch of b
+    /// contributes b responses of weight 1/b).
+    pub mean_batch: f64,
+    /// Mean server-side model time (backbone + head) per request, ms.
+    pub model_ms: f64,
+    /// Mean server-side total time per request, ms.
+    pub server_ms: f64,
+}
+
+/// A request matching the model: every required camera as a raw view of the model's size, zero
+/// state, a fixed prompt.
+pub fn template_request(meta: &pb::Metadata) -> pb::InferRequest {
+    let (h, w) = (meta.image_height.max(1), meta.image_width.max(1));
+    let images = meta
+        .required_cameras
+        .iter()
+        .enumerate()
+        .map(|(i, name)| {
+            let data: Vec<u8> = (0..h * w * 3)
+                .map(|p| ((p as usize * 7 + i * 31) % 251) as u8)
+                .collect();
+            (
+                name.clone(),
+                pb::Image {
+                    data: Some(pb::image::Data::Raw(pb::RawImage {
+                        height: h,
+                        width: w,
+                        data,
+                    })),
+                },
+            )
+        })
+        .collect();
+    pb::InferRequest {
+        images,
+        state: vec![0.0; meta.state_dim as usize],
+        prompt: "pick up the cup".into(),
+        ..Default::default()
+    }
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+struct RobotStats {
+    latencies_ms: Vec<f64>,
+    inv_batch: f64,
+    model_ms: f64,
+    server_ms: f64,
+    errors: usize,
+}
+
+async fn robot(
+    addr: SocketAddr,
+    cfg: LoadConfig,
+    template: pb::InferRequest,
+    id: usize,
+    until: Arc<tokio::sync::OnceCell<Instant>>,
+) -> anyhow::Result<RobotStats> {
+    let mut client = PolicyServiceClient::connect(format!("http://{addr}"))
+        .await
+        .context("connecting")?
+        .max_decoding_message_size(64 << 20)
+        .max_encoding_message_size(64 << 20);
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    let mut responses = client.infer(ReceiverStream::new(rx)).await?.into_inner();
+    let mut stats = RobotStats {
+        latencies_ms: vec![],
+        inv_batch: 0.0,
+        model_ms: 0.0,
+        server_ms: 0.0,
+        errors: 0,
+    };
+    let mut k = 0u64;
+    loop {
+        let measuring = k as usize >= cfg.warmup_requests;
+        if measuring {
+            let end = *until
+                .get_or_init(|| async { Instant::now() + cfg.duration })
+                .await;
+            if Instant::now() >= end {
+                break;
+            }
+        }
+        let mut req = template.clone();
+        req.request_id = format!("{id}-{k}");
+        req.head = cfg.head.clone();
+        req.flow_steps = cfg.flow_steps;
+        req.noise = Some(pb::infer_request::Noise::Seed(id as u64 * 1_000_000 + k));
+        let t0 = Instant::now();
+        tx.send(req).await.context("stream closed")?;
+        let resp = responses.message().await?.context("stream ended")?;
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        k += 1;
+        if !measuring {
+            continue;
+        }
+        if resp.status.is_some() {
+            stats.errors += 1;
+            continue;
+        }
+        stats.latencies_ms.push(ms);
+        stats.inv_batch += 1.0 / resp.batch_size.max(1) as f64;
+        if let Some(t) = resp.timings {
+            stats.model_ms += t.backbone_ms + t.head_ms;
+            stats.server_ms += t.total_ms;
+        }
+    }
+    Ok(stats)
+}
+
+/// Drives a running server.
+pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadReport> {
+    let mut client = PolicyServiceClient::connect(format!("http://{addr}"))
+        .await
+        .context("connecting")?;
+    let meta = client
+        .get_metadata(pb::GetMetadataRequest {})
+        .await?
+        .into_inner();
+    let template = template_request(&meta);
+    // All robots start measuring together: the clock starts when the first one finishes warm-up.
+    let until = Arc::new(tokio::sync::OnceCell::new());
+    let t0 = Instant::now();
+    let tasks: Vec<_> = (0..cfg.robots)
+        .map(|i| tokio::spawn(robot(addr, cfg.clone(), template.clone(), i, until.clone())))
+        .collect();
+    let mut all = vec![];
+    let (mut inv_batch, mut model_ms, mut server_ms, mut errors) = (0.0, 0.0, 0.0, 0);
+    for t in tasks {
+        let s = t.await.context("robot task")??;
+        all.extend(s.latencies_ms);
+        inv_batch += s.inv_batch;
+        model_ms += s.model_ms;
+        server_ms += s.server_ms;
+        errors += s.errors;
+    }
+    let start = until.get().map(|end| *end - cfg.duration).unwrap_or(t0);
+    let elapsed = start.elapsed();
+    all.sort_by(f64::total_cmp);
+    let n = all.len();
+    Ok(LoadReport {
+        robots: cfg.robots,
+        requests: n,
+        errors,
+        elapsed,
+        hz: n as f64 / elapsed.as_secs_f64(),
+        p50_ms: percentile(&all, 0.5),
+        p99_ms: percentile(&all, 0.99),
+        mean_batch: if inv_batch > 0.0 {
+            n as f64 / inv_batch
+        } else {
+            0.0
+        },
+        model_ms: model_ms / n.max(1) as f64,
+        server_ms: server_ms / n.max(1) as f64,
+    })
+}
+
+/// Starts an in-process server on loopback with `batcher`, drives it with each robot count,
+/// and shuts it down.
+pub async fn run_suite<M: PolicyModel>(
+    model: Arc<M>,
+    batcher: BatcherConfig,
+    robots: &[usize],
+    base: LoadConfig,
+) -> anyhow::Result<Vec<LoadReport>> {
+    let config = ServeConfig {
+        batcher,
+        ..ServeConfig::ephemeral()
+    };
+    let handle = start(config, model).await?;
+    handle.wait_warm(Duration::from_secs(600)).await?;
+    let mut reports = vec![];
+    for &n in robots {
+        reports.push(
+            drive(
+                handle.grpc_addr,
+                LoadConfig {
+                    robots: n,
+                    ..base.clone()
+                },
+            )
+            .await?,
+        );
+    }
+    handle.shutdown().await?;
+    Ok(reports)
+}
+
+/// A fixed-width table of reports.
+pub fn format_table(title: &str, reports: &[LoadReport]) -> String {
+    let mut s = format!(
+        "{title}\n{:>6} {:>9} {:>10} {:>9} {:>9} {:>10} {:>10} {:>10} {:>6}\n",
+        "robots",
+        "requests",
+        "agg Hz",
+        "p50 ms",
+        "p99 ms",
+        "batch",
+        "model ms",
+        "server ms",
+        "errors"
+    );
+    for r in reports {
+        s += &format!(
+            "{:>6} {:>9} {:>10.1} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>10.2} {:>6}\n",
+            r.robots,
+            r.requests,
+            r.hz,
+            r.p50_ms,
+            r.p99_ms,
+            r.mean_batch,
+            r.model_ms,
+            r.server_ms,
+            r.errors
+        );
+    }
+    s
+}

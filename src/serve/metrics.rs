@@ -1,0 +1,385 @@
+//! Metric names, buckets and the one place that records them.
+//!
+//! Every server owns its own Prometheus recorder (not the process-global one), so several servers
+//! in one process (tests) keep separate counts, and `/metrics` renders exactly this server's view.
+//! Names are fixed: dashboards are written against them. Units are seconds.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use metrics::{Key, Label, Level, Metadata, Recorder};
+use metrics_exporter_prometheus::{
+    Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder,
+};
+
+pub const REQUESTS_TOTAL: &str = "imle_vla_requests_total";
+pub const REQUEST_DURATION: &str = "imle_vla_request_duration_seconds";
+pub const QUEUE_DURATION: &str = "imle_vla_queue_duration_seconds";
+pub const BACKBONE_DURATION: &str = "imle_vla_backbone_duration_seconds";
+pub const HEAD_DURATION: &str = "imle_vla_head_duration_seconds";
+pub const BATCH_SIZE: &str = "imle_vla_batch_size";
+pub const FORWARD_PASSES_TOTAL: &str = "imle_vla_forward_passes_total";
+pub const INFERENCE_HZ: &str = "imle_vla_inference_hz";
+pub const ACTIONS_TOTAL: &str = "imle_vla_actions_total";
+pub const ACTION_THROUGHPUT: &str = "imle_vla_action_throughput";
+pub const QUEUE_DEPTH: &str = "imle_vla_queue_depth";
+pub const OPEN_STREAMS: &str = "imle_vla_open_streams";
+pub const BATCHES_TOTAL: &str = "imle_vla_batches_total";
+
+/// Latency buckets (seconds): 100 us to 10 s, dense where a robot's control loop cares.
+const LATENCY_BUCKETS: &[f64] = &[
+    0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.075, 0.1, 0.15, 0.25, 0.5,
+    0.75, 1.0, 2.5, 5.0, 10.0,
+];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0, 64.0];
+
+/// Width of the sliding window behind the two rate gauges.
+const RATE_WINDOW: Duration = Duration::from_secs(10);
+
+const META: Metadata<'static> = Metadata::new("imle_vla::serve", Level::INFO, None);
+
+/// Which transport a request came in on (a label value).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Transport {
+    Grpc,
+    Http,
+    Websocket,
+}
+
+impl Transport {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Transport::Grpc => "grpc",
+            Transport::Http => "http",
+            Transport::Websocket => "websocket",
+        }
+    }
+}
+
+/// Per-head event times inside the sliding window: (when, actions in that result).
+#[derive(Default)]
+struct Window {
+    events: VecDeque<(Instant, u64)>,
+}
+
+impl Window {
+    fn prune(&mut self, now: Instant) {
+        while let Some(&(t, _)) = self.events.front() {
+            if now.duration_since(t) > RATE_WINDOW {
+                self.events.pop_front();
+            } else {
+                break;
+            }
+        }
+    }
+
+    /// (forward passes per second, actions per second) over the window.
+    fn rates(&self) -> (f64, f64) {
+        let secs = RATE_WINDOW.as_secs_f64();
+        let passes = self.events.len() as f64;
+        let actions: u64 = self.events.iter().map(|&(_, a)| a).sum();
+        (passes / secs, actions as f64 / secs)
+    }
+}
+
+pub struct Metrics {
+    recorder: PrometheusRecorder,
+    handle: PrometheusHandle,
+    windows: Mutex<HashMap<String, Window>>,
+}
+
+impl Default for Metrics {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Metrics {
+    pub fn new() -> Self {
+        let mut builder = PrometheusBuilder::new().set_enable_unit_suffix(false);
+        for name in [
+            REQUEST_DURATION,
+            QUEUE_DURATION,
+            BACKBONE_DURATION,
+            HEAD_DURATION,
+        ] {
+            builder = builder
+                .set_buckets_for_metric(Matcher::Full(name.to_string()), LATENCY_BUCKETS)
+                .expect("non-empty buckets");
+        }
+        builder = builder
+            .set_buckets_for_metric(Matcher::Full(BATCH_SIZE.to_string()), BATCH_BUCKETS)
+            .expect("non-empty buckets");
+        let recorder = builder.build_recorder();
+        let handle = recorder.handle();
+        let m = Self {
+            recorder,
+            handle,
+            windows: Mutex::new(HashMap::new()),
+        };
+        m.describe();
+        // Gauges that exist from the start, so a scrape of an idle server shows them at 0.
+        m.gauge(QUEUE_DEPTH, vec![]).set(0.0);
+        for t in [Transport::Grpc, Transport::Websocket] {
+            m.gauge(OPEN_STREAMS, vec![Label::new("transport", t.as_str())])
+                .set(0.0);
+        }
+        m
+    }
+
+    fn describe(&self) {
+        let r = &self.recorder;
+        r.describe_counter(
+            REQUESTS_TOTAL.into(),
+            None,
+            "Requests finished, by head, transport and status code.".into(),
+        );
+        r.describe_histogram(
+            REQUEST_DURATION.into(),
+            None,
+            "Time from receipt to response, seconds.".into(),
+        );
+        r.describe_histogram(
+            QUEUE_DURATION.into(),
+            None,
+            "Time a request waited in the batch queue, seconds.".into(),
+        );
+        r.describe_histogram(
+            BACKBONE_DURATION.into(),
+            None,
+            "Wall time of one shared backbone (prefix) pass, seconds.".into(),
+        );
+        r.describe_histogram(
+            HEAD_DURATION.into(),
+            None,
+            "Wall time of a head pass for one request, seconds.".into(),
+        );
+        r.describe_histogram(
+            BATCH_SIZE.into(),
+            None,
+            "Requests per backbone pass.".into(),
+        );
+        r.describe_counter(
+            FORWARD_PASSES_TOTAL.into(),
+            None,
+            "Policy inferences (one action chunk each), by head.".into(),
+        );
+        r.describe_gauge(
+            INFERENCE_HZ.into(),
+            None,
+            "Policy inferences per second over a 10 s window, by head.".into(),
+        );
+        r.describe_counter(
+            ACTIONS_TOTAL.into(),
+            None,
+            "Actions (chunk steps) returned, by head.".into(),
+        );
+        r.describe_gauge(
+            ACTION_THROUGHPUT.into(),
+            None,
+            "Actions per second over a 10 s window, by head.".into(),
+        );
+        r.describe_gauge(
+            QUEUE_DEPTH.into(),
+            None,
+            "Requests waiting in the batch queue.".into(),
+        );
+        r.describe_gauge(
+            OPEN_STREAMS.into(),
+            None,
+            "Open gRPC Infer streams and websocket sessions.".into(),
+        );
+        r.describe_counter(BATCHES_TOTAL.into(), None, "Backbone passes run.".into());
+    }
+
+    fn counter(&self, name: &'static str, labels: Vec<Label>) -> metrics::Counter {
+        self.recorder
+            .register_counter(&Key::from_parts(name, labels), &META)
+    }
+    fn gauge(&self, name: &'static str, labels: Vec<Label>) -> metrics::Gauge {
+        self.recorder
+            .register_gauge(&Key::from_parts(name, labels), &META)
+    }
+    fn histogram(&self, name: &'static str, labels: Vec<Label>) -> metrics::Histogram {
+        self.recorder
+            .register_histogram(&Key::from_parts(name, labels), &META)
+    }
+
+    /// One finished request (any outcome). `status` is the gRPC code name, e.g. "OK".
+    pub fn request_finished(
+        &self,
+        head: &str,
+        transport: Transport,
+        status: &str,
+        total: Duration,
+    ) {
+        let head = Label::new("head", head.to_string());
+        let tr = Label::new("transport", transport.as_str());
+        self.counter(
+            REQUESTS_TOTAL,
+            vec![
+                head.clone(),
+                tr.clone(),
+                Label::new("status", status.to_string()),
+            ],
+        )
+        .increment(1);
+        self.histogram(REQUEST_DURATION, vec![head, tr])
+            .record(total.as_secs_f64());
+    }
+
+    pub fn queue_wait(&self, wait: Duration) {
+        self.histogram(QUEUE_DURATION, vec![])
+            .record(wait.as_secs_f64());
+    }
+
+    /// One backbone pass over `size` requests.
+    pub fn batch_ran(&self, size: usize, backbone_s: f64) {
+        self.counter(BATCHES_TOTAL, vec![]).increment(1);
+        self.histogram(BATCH_SIZE, vec![]).record(size as f64);
+        self.histogram(BACKBONE_DURATION, vec![]).record(backbone_s);
+    }
+
+    /// One successful inference of `head` that produced `actions` action steps.
+    pub fn inference_done(&self, head: &str, head_s: f64, actions: u64) {
+        let label = || vec![Label::new("head", head.to_string())];
+        self.histogram(HEAD_DURATION, label()).record(head_s);
+        self.counter(FORWARD_PASSES_TOTAL, label()).increment(1);
+        self.counter(ACTIONS_TOTAL, label()).increment(actions);
+        let now = Instant::now();
+        let mut windows = self.windows.lock().unwrap_or_else(|e| e.into_inner());
+        let w = windows.entry(head.to_string()).or_default();
+        w.events.push_back((now, actions));
+        w.prune(now);
+        let (hz, aps) = w.rates();
+        drop(windows);
+        self.gauge(INFERENCE_HZ, label()).set(hz);
+        self.gauge(ACTION_THROUGHPUT, label()).set(aps);
+    }
+
+    pub fn set_queue_depth(&self, depth: usize) {
+        self.gauge(QUEUE_DEPTH, vec![]).set(depth as f64);
+    }
+
+    pub fn stream_opened(&self, transport: Transport) {
+        self.gauge(
+            OPEN_STREAMS,
+            vec![Label::new("transport", transport.as_str())],
+        )
+        .increment(1.0);
+    }
+    pub fn stream_closed(&self, transport: Transport) {
+        self.gauge(
+            OPEN_STREAMS,
+            vec![Label::new("transport", transport.as_str())],
+        )
+        .decrement(1.0);
+    }
+
+    /// Prometheus text. The rate gauges are refreshed first so an idle server decays to 0.
+    pub fn render(&self) -> String {
+        let now = Instant::now();
+        let rates: Vec<(String, f64, f64)> = {
+            let mut windows = self.windows.lock().unwrap_or_else(|e| e.into_inner());
+            windows
+                .iter_mut()
+                .map(|(head, w)| {
+                    w.prune(now);
+                    let (hz, aps) = w.rates();
+                    (head.clone(), hz, aps)
+                })
+                .collect()
+        };
+        for (head, hz, aps) in rates {
+            self.gauge(INFERENCE_HZ, vec![Label::new("head", head.clone())])
+                .set(hz);
+            self.gauge(ACTION_THROUGHPUT, vec![Label::new("head", head)])
+                .set(aps);
+        }
+        self.handle.render()
+    }
+}
+
+/// Reads one sample from Prometheus text: the value of the line `name{labels}` (or `name` with no
+/// labels when `labels` is empty). Labels must be given in the exporter's order. For tests and the
+/// load generator.
+pub fn sample(text: &str, name: &str, labels: &str) -> Option<f64> {
+    let want = if labels.is_empty() {
+        name.to_string()
+    } else {
+        format!("{name}{{{labels}}}")
+    };
+    text.lines().find_map(|line| {
+        let (key, value) = line.rsplit_once(' ')?;
+        (key == want).then(|| value.parse().ok()).flatten()
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn renders_names_buckets_and_counts() {
+        let m = Metrics::new();
+        m.request_finished("flow", Transport::Grpc, "OK", Duration::from_millis(3));
+        m.request_finished("flow", Transport::Grpc, "OK", Duration::from_millis(4));
+        m.request_finished(
+            "cimle",
+            Transport::Http,
+            "INVALID_ARGUMENT",
+            Duration::from_millis(1),
+        );
+        m.batch_ran(3, 0.002);
+        m.inference_done("flow", 0.001, 10);
+        m.stream_opened(Transport::Grpc);
+        m.set_queue_depth(5);
+        let text = m.render();
+        assert_eq!(
+            sample(
+                &text,
+                REQUESTS_TOTAL,
+                "head=\"flow\",transport=\"grpc\",status=\"OK\""
+            ),
+            Some(2.0)
+        );
+        assert_eq!(
+            sample(
+                &text,
+                REQUESTS_TOTAL,
+                "head=\"cimle\",transport=\"http\",status=\"INVALID_ARGUMENT\""
+            ),
+            Some(1.0)
+        );
+        // Explicit buckets: histograms, not summaries.
+        assert!(text.contains("imle_vla_request_duration_seconds_bucket{head=\"flow\",transport=\"grpc\",le=\"0.005\"} 2"), "{text}");
+        assert!(
+            text.contains("imle_vla_batch_size_bucket{le=\"4\"} 1"),
+            "{text}"
+        );
+        assert_eq!(sample(&text, BATCHES_TOTAL, ""), Some(1.0));
+        assert_eq!(sample(&text, ACTIONS_TOTAL, "head=\"flow\""), Some(10.0));
+        assert_eq!(
+            sample(&text, FORWARD_PASSES_TOTAL, "head=\"flow\""),
+            Some(1.0)
+        );
+        assert_eq!(sample(&text, INFERENCE_HZ, "head=\"flow\""), Some(0.1));
+        assert_eq!(sample(&text, ACTION_THROUGHPUT, "head=\"flow\""), Some(1.0));
+        assert_eq!(sample(&text, QUEUE_DEPTH, ""), Some(5.0));
+        assert_eq!(sample(&text, OPEN_STREAMS, "transport=\"grpc\""), Some(1.0));
+        assert_eq!(
+            sample(&text, OPEN_STREAMS, "transport=\"websocket\""),
+            Some(0.0)
+        );
+    }
+
+    #[test]
+    fn separate_servers_keep_separate_counts() {
+        let a = Metrics::new();
+        let b = Metrics::new();
+        a.batch_ran(1, 0.0);
+        assert_eq!(sample(&a.render(), BATCHES_TOTAL, ""), Some(1.0));
+        assert_eq!(sample(&b.render(), BATCHES_TOTAL, ""), None);
+    }
+}

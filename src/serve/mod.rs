@@ -1,0 +1,436 @@
+//! The server: gRPC, HTTP and the openpi websocket in one process over one batcher.
+//!
+//! Layout: each transport (`grpc`, `http`, `openpi_ws`) only decodes, hands a `pb::InferRequest`
+//! to `pipeline::infer` (validation in `validate`, queueing in `batcher`), and encodes the answer.
+//! `metrics` defines every metric name once.
+//!
+//! Lifecycle: `start` binds all ports, then warms the model in the background; gRPC health and
+//! `/readyz` report NOT_SERVING / 503 until warm-up is done. Shutdown: readiness goes 503 first,
+//! (optionally) a drain delay lets load balancers notice, streams stop taking new requests and
+//! finish the ones in flight, listeners close, the batcher runs what is queued, then `wait` returns.
+
+pub mod auth;
+pub mod batcher;
+pub mod error;
+pub mod grpc;
+pub mod http;
+pub mod loadgen;
+pub mod metrics;
+pub mod model;
+pub mod msgpack_numpy;
+pub mod openpi_ws;
+pub mod pipeline;
+#[doc(hidden)]
+pub mod testing;
+pub mod validate;
+
+/// Code generated from `proto/imle_vla/v1/policy.proto`.
+pub mod pb {
+    #![allow(clippy::all)]
+    tonic::include_proto!("imle_vla.v1");
+    /// For server reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        tonic::include_file_descriptor_set!("imle_vla_v1_descriptor");
+}
+
+use std::future::IntoFuture;
+use std::net::{IpAddr, Ipv4Addr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use axum::serve::ListenerExt;
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::server::TcpIncoming;
+use tonic::{Request, Status};
+use tonic_health::ServingStatus;
+
+pub use batcher::BatcherConfig;
+pub use error::ServeError;
+pub use model::PolicyModel;
+pub use pipeline::AppState;
+pub use validate::Limits;
+
+use auth::Auth;
+use metrics::Metrics;
+
+/// A certificate chain and private key, PEM files.
+#[derive(Clone, Debug)]
+pub struct TlsFiles {
+    pub cert: PathBuf,
+    pub key: PathBuf,
+}
+
+#[derive(Clone, Debug)]
+pub struct ServeConfig {
+    pub host: IpAddr,
+    /// Port 0 binds an ephemeral port; `ServerHandle` reports the bound addresses.
+    pub grpc_port: u16,
+    pub http_port: u16,
+    pub ws_port: u16,
+    pub batcher: BatcherConfig,
+    pub limits: Limits,
+    pub api_key: Option<String>,
+    /// Require the API key on health, readiness and metrics too.
+    pub protect_health: bool,
+    /// TLS for the gRPC port (rustls).
+    pub grpc_tls: Option<TlsFiles>,
+    /// Time between readiness going 503 and streams being asked to finish.
+    pub drain_delay: Duration,
+    /// Longest wait for in-flight work at shutdown.
+    pub shutdown_grace: Duration,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        Self {
+            host: IpAddr::V4(Ipv4Addr::UNSPECIFIED),
+            grpc_port: 50051,
+            http_port: 8080,
+            ws_port: 8000,
+            batcher: BatcherConfig::default(),
+            limits: Limits::default(),
+            api_key: None,
+            protect_health: false,
+            grpc_tls: None,
+            drain_delay: Duration::ZERO,
+            shutdown_grace: Duration::from_secs(30),
+        }
+    }
+}
+
+impl ServeConfig {
+    /// Loopback with ephemeral ports (tests, benchmarks).
+    pub fn ephemeral() -> Self {
+        Self {
+            host: IpAddr::V4(Ipv4Addr::LOCALHOST),
+            grpc_port: 0,
+            http_port: 0,
+            ws_port: 0,
+            ..Self::default()
+        }
+    }
+}
+
+/// Counts websocket sessions, so shutdown can wait for them (upgraded connections are no longer
+/// tracked by the HTTP server).
+#[derive(Clone)]
+pub struct Sessions(Arc<watch::Sender<usize>>);
+
+pub struct SessionGuard(Arc<watch::Sender<usize>>);
+
+impl Sessions {
+    fn new() -> Self {
+        Self(Arc::new(watch::channel(0).0))
+    }
+    pub fn enter(&self) -> SessionGuard {
+        self.0.send_modify(|n| *n += 1);
+        SessionGuard(self.0.clone())
+    }
+    async fn idle(&self) {
+        let mut rx = self.0.subscribe();
+        let _ = rx.wait_for(|n| *n == 0).await;
+    }
+}
+
+impl Drop for SessionGuard {
+    fn drop(&mut self) {
+        self.0.send_modify(|n| *n -= 1);
+    }
+}
+
+/// A running server.
+pub struct ServerHandle<M: PolicyModel> {
+    pub grpc_addr: SocketAddr,
+    pub http_addr: SocketAddr,
+    pub ws_addr: SocketAddr,
+    state: Arc<AppState<M>>,
+    trigger: watch::Sender<bool>,
+    supervisor: JoinHandle<anyhow::Result<()>>,
+}
+
+impl<M: PolicyModel> ServerHandle<M> {
+    pub fn state(&self) -> &Arc<AppState<M>> {
+        &self.state
+    }
+
+    /// Starts the graceful shutdown (returns at once).
+    pub fn begin_shutdown(&self) {
+        let _ = self.trigger.send(true);
+    }
+
+    /// Waits until the server has stopped (after `begin_shutdown`, or a failed warm-up).
+    pub async fn wait(self) -> anyhow::Result<()> {
+        self.supervisor.await.context("server supervisor")?
+    }
+
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        self.begin_shutdown();
+        self.wait().await
+    }
+
+    /// Waits until the model is warm (for tests and benchmarks).
+    pub async fn wait_warm(&self, timeout: Duration) -> anyhow::Result<()> {
+        let t0 = tokio::time::Instant::now();
+        while !self.state.is_warm() {
+            anyhow::ensure!(t0.elapsed() < timeout, "model not warm after {timeout:?}");
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        Ok(())
+    }
+}
+
+const POLICY_SERVICE: &str = "imle_vla.v1.PolicyService";
+
+async fn set_health(reporter: &tonic_health::server::HealthReporter, status: ServingStatus) {
+    reporter.set_service_status("", status).await;
+    reporter.set_service_status(POLICY_SERVICE, status).await;
+}
+
+fn interceptor(
+    auth: Auth,
+    health: bool,
+) -> impl Fn(Request<()>) -> Result<Request<()>, Status> + Clone {
+    move |req: Request<()>| {
+        let header = req.metadata().get("authorization").map(|v| v.as_bytes());
+        let ok = if health {
+            auth.check_health(header)
+        } else {
+            auth.check(header)
+        };
+        if ok {
+            Ok(req)
+        } else {
+            Err(Status::unauthenticated(
+                "missing or wrong API key (metadata `authorization: Bearer <key>`)",
+            ))
+        }
+    }
+}
+
+async fn bind(host: IpAddr, port: u16, what: &str) -> anyhow::Result<TcpListener> {
+    TcpListener::bind(SocketAddr::new(host, port))
+        .await
+        .with_context(|| format!("binding the {what} port {host}:{port}"))
+}
+
+/// Binds every port, starts serving, and warms the model in the background.
+pub async fn start<M: PolicyModel>(
+    config: ServeConfig,
+    model: Arc<M>,
+) -> anyhow::Result<ServerHandle<M>> {
+    let grpc_listener = bind(config.host, config.grpc_port, "gRPC").await?;
+    let http_listener = bind(config.host, config.http_port, "HTTP").await?;
+    let ws_listener = bind(config.host, config.ws_port, "websocket").await?;
+    let (grpc_addr, http_addr, ws_addr) = (
+        grpc_listener.local_addr()?,
+        http_listener.local_addr()?,
+        ws_listener.local_addr()?,
+    );
+
+    let metrics = Arc::new(Metrics::new());
+    let batcher = batcher::Batcher::start(model.clone(), config.batcher.clone(), metrics.clone())
+        .context("starting model threads")?;
+    let auth = Auth::new(config.api_key.clone(), config.protect_health);
+    let (stop_streams_tx, stop_streams_rx) = watch::channel(false);
+    let state = Arc::new(AppState::new(
+        model.clone(),
+        batcher,
+        metrics,
+        config.limits.clone(),
+        auth.clone(),
+        stop_streams_rx,
+    ));
+
+    let (reporter, health_service) = tonic_health::server::health_reporter();
+    set_health(&reporter, ServingStatus::NotServing).await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .context("building reflection")?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .context("building reflection")?;
+
+    let (servers_stop_tx, servers_stop_rx) = watch::channel(false);
+    let stopped = |rx: &watch::Receiver<bool>| {
+        let mut rx = rx.clone();
+        async move {
+            let _ = rx.wait_for(|s| *s).await;
+        }
+    };
+
+    // gRPC.
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &config.grpc_tls {
+        let cert =
+            std::fs::read(&tls.cert).with_context(|| format!("reading {}", tls.cert.display()))?;
+        let key =
+            std::fs::read(&tls.key).with_context(|| format!("reading {}", tls.key.display()))?;
+        builder = builder
+            .tls_config(
+                tonic::transport::ServerTlsConfig::new()
+                    .identity(tonic::transport::Identity::from_pem(cert, key)),
+            )
+            .context("gRPC TLS configuration")?;
+    }
+    let policy = InterceptedService::new(
+        grpc::GrpcPolicy::new(state.clone()).into_server(),
+        interceptor(auth.clone(), false),
+    );
+    let router = builder
+        .add_service(InterceptedService::new(
+            health_service,
+            interceptor(auth.clone(), true),
+        ))
+        .add_service(InterceptedService::new(
+            reflection_v1,
+            interceptor(auth.clone(), true),
+        ))
+        .add_service(InterceptedService::new(
+            reflection_v1alpha,
+            interceptor(auth.clone(), true),
+        ))
+        .add_service(policy);
+    let incoming = TcpIncoming::from(grpc_listener).with_nodelay(Some(true));
+    let grpc_task =
+        tokio::spawn(router.serve_with_incoming_shutdown(incoming, stopped(&servers_stop_rx)));
+
+    // HTTP.
+    let http_app = http::router(state.clone());
+    let http_task = tokio::spawn(
+        axum::serve(
+            http_listener.tap_io(|tcp| drop(tcp.set_nodelay(true))),
+            http_app,
+        )
+        .with_graceful_shutdown(stopped(&servers_stop_rx))
+        .into_future(),
+    );
+
+    // openpi websocket.
+    let sessions = Sessions::new();
+    let ws_app = openpi_ws::router(state.clone(), sessions.clone());
+    let ws_task = tokio::spawn(
+        axum::serve(
+            ws_listener.tap_io(|tcp| drop(tcp.set_nodelay(true))),
+            ws_app,
+        )
+        .with_graceful_shutdown(stopped(&servers_stop_rx))
+        .into_future(),
+    );
+
+    // Warm-up off the async workers; readiness follows it.
+    let (trigger, mut trigger_rx) = watch::channel(false);
+    let warm_state = state.clone();
+    let warm_reporter = reporter.clone();
+    let warm_trigger = trigger.clone();
+    let warm_task: JoinHandle<anyhow::Result<()>> = tokio::spawn(async move {
+        let m = warm_state.model.clone();
+        let t0 = std::time::Instant::now();
+        let r = tokio::task::spawn_blocking(move || m.warmup())
+            .await
+            .context("warm-up task")?;
+        if let Err(e) = r {
+            tracing::error!(error = %e, "warm-up failed; shutting down");
+            let _ = warm_trigger.send(true);
+            return Err(e.context("model warm-up"));
+        }
+        if *warm_trigger.borrow() {
+            return Ok(());
+        }
+        warm_state.set_warm();
+        set_health(&warm_reporter, ServingStatus::Serving).await;
+        tracing::info!(seconds = t0.elapsed().as_secs_f64(), "model warm; serving");
+        Ok(())
+    });
+
+    tracing::info!(%grpc_addr, %http_addr, %ws_addr, model = %model.metadata().model_id, "listening");
+
+    let sup_state = state.clone();
+    let drain_delay = config.drain_delay;
+    let grace = config.shutdown_grace;
+    let supervisor = tokio::spawn(async move {
+        let _ = trigger_rx.wait_for(|t| *t).await;
+        tracing::info!("shutting down: readiness off");
+        sup_state.set_draining();
+        set_health(&reporter, ServingStatus::NotServing).await;
+        tokio::time::sleep(drain_delay).await;
+        let _ = stop_streams_tx.send(true);
+        let _ = servers_stop_tx.send(true);
+        let all = async {
+            let (g, h, w) = tokio::join!(grpc_task, http_task, ws_task);
+            sessions.idle().await;
+            (g, h, w)
+        };
+        match tokio::time::timeout(grace, all).await {
+            Ok((g, h, w)) => {
+                g.context("gRPC task")?.context("gRPC server")?;
+                h.context("HTTP task")?.context("HTTP server")?;
+                w.context("websocket task")?.context("websocket server")?;
+            }
+            Err(_) => tracing::warn!(
+                ?grace,
+                "in-flight work did not finish in time; exiting anyway"
+            ),
+        }
+        let s = sup_state.clone();
+        tokio::task::spawn_blocking(move || s.batcher.shutdown())
+            .await
+            .context("batcher shutdown")?;
+        let warm = if warm_task.is_finished() {
+            warm_task.await.context("warm-up task")?
+        } else {
+            Ok(())
+        };
+        tracing::info!("stopped");
+        warm
+    });
+
+    Ok(ServerHandle {
+        grpc_addr,
+        http_addr,
+        ws_addr,
+        state,
+        trigger,
+        supervisor,
+    })
+}
+
+/// Serves until SIGTERM or Ctrl-C, then shuts down gracefully.
+pub async fn run<M: PolicyModel>(config: ServeConfig, model: Arc<M>) -> anyhow::Result<()> {
+    let handle = start(config, model).await?;
+    let trigger = handle.trigger.clone();
+    tokio::spawn(async move {
+        shutdown_signal().await;
+        let _ = trigger.send(true);
+    });
+    handle.wait().await
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("Ctrl-C received"),
+        _ = term => tracing::info!("SIGTERM received"),
+    }
+}

@@ -1,0 +1,299 @@
+//! The path every transport shares: validate, prepare, queue, await, account. Transports only
+//! decode their wire format into `pb::InferRequest` and encode the `Answer`.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use tokio::sync::watch;
+use tonic::Code;
+
+use super::auth::Auth;
+use super::batcher::Batcher;
+use super::error::ServeError;
+use super::metrics::{Metrics, Transport};
+use super::model::PolicyModel;
+use super::pb;
+use super::validate::{self, Limits};
+use crate::engine::InferResult;
+
+/// Everything the transports share.
+pub struct AppState<M: PolicyModel> {
+    pub model: Arc<M>,
+    pub batcher: Batcher<M>,
+    pub metrics: Arc<Metrics>,
+    pub limits: Limits,
+    pub auth: Auth,
+    ready: AtomicBool,
+    draining: AtomicBool,
+    /// Flips to true when streams must stop taking requests (after in-flight ones are answered).
+    pub stop_streams: watch::Receiver<bool>,
+}
+
+impl<M: PolicyModel> AppState<M> {
+    pub fn new(
+        model: Arc<M>,
+        batcher: Batcher<M>,
+        metrics: Arc<Metrics>,
+        limits: Limits,
+        auth: Auth,
+        stop_streams: watch::Receiver<bool>,
+    ) -> Self {
+        Self {
+            model,
+            batcher,
+            metrics,
+            limits,
+            auth,
+            ready: AtomicBool::new(false),
+            draining: AtomicBool::new(false),
+            stop_streams,
+        }
+    }
+
+    /// Loaded and warmed.
+    pub fn is_warm(&self) -> bool {
+        self.ready.load(Ordering::SeqCst)
+    }
+    pub(crate) fn set_warm(&self) {
+        self.ready.store(true, Ordering::SeqCst);
+    }
+    /// Ready for new traffic: warm and not draining.
+    pub fn is_ready(&self) -> bool {
+        self.is_warm() && !self.draining.load(Ordering::SeqCst)
+    }
+    pub(crate) fn set_draining(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+    }
+
+    pub fn max_message_bytes(&self) -> usize {
+        self.limits.max_message_bytes
+    }
+
+    pub fn metadata_pb(&self) -> pb::Metadata {
+        let m = self.model.metadata();
+        pb::Metadata {
+            model_id: m.model_id.clone(),
+            heads: m
+                .heads
+                .iter()
+                .map(|h| pb::HeadInfo {
+                    name: h.name.clone(),
+                    default_steps: h.default_steps,
+                    max_steps: h.max_steps,
+                })
+                .collect(),
+            default_head: m.default_head.clone(),
+            action_dim: m.action_dim as u32,
+            horizon: m.horizon as u32,
+            model_action_dim: m.model_action_dim as u32,
+            model_horizon: m.horizon as u32,
+            cameras: m.cameras.clone(),
+            required_cameras: m.required_cameras.clone(),
+            image_height: m.image_height as u32,
+            image_width: m.image_width as u32,
+            state_dim: m.state_dim as u32,
+            max_prompt_tokens: m.max_prompt_tokens as u32,
+            max_flow_steps: m.max_flow_steps,
+            max_message_bytes: self.limits.max_message_bytes as u64,
+            max_batch_size: self.batcher.config().max_batch_size as u32,
+            robot: m.robot.clone(),
+        }
+    }
+}
+
+/// Server-side times of one request, seconds.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Timings {
+    pub queue_s: f64,
+    pub backbone_s: f64,
+    pub head_s: f64,
+    pub total_s: f64,
+}
+
+/// The outcome of one request, ready for any transport to encode.
+#[derive(Debug)]
+pub struct Answer {
+    pub request_id: String,
+    pub head: String,
+    pub result: Result<InferResult, ServeError>,
+    pub timings: Timings,
+}
+
+impl Answer {
+    pub fn to_pb(&self, model_id: &str) -> pb::InferResponse {
+        let t = &self.timings;
+        let timings = Some(pb::Timings {
+            queue_ms: t.queue_s * 1e3,
+            backbone_ms: t.backbone_s * 1e3,
+            head_ms: t.head_s * 1e3,
+            total_ms: t.total_s * 1e3,
+        });
+        match &self.result {
+            Ok(r) => pb::InferResponse {
+                request_id: self.request_id.clone(),
+                status: None,
+                actions: r.actions.clone(),
+                horizon: r.horizon as u32,
+                action_dim: r.action_dim as u32,
+                head: r.head.clone(),
+                timings,
+                batch_size: r.batch_size as u32,
+                model_id: model_id.to_string(),
+            },
+            Err(e) => pb::InferResponse {
+                request_id: self.request_id.clone(),
+                status: Some(pb::Status {
+                    code: e.code as i32,
+                    message: e.message.clone(),
+                }),
+                head: self.head.clone(),
+                timings,
+                model_id: model_id.to_string(),
+                ..Default::default()
+            },
+        }
+    }
+}
+
+/// Records the request in metrics exactly once, including when the future is dropped because the
+/// client went away (then as CANCELLED).
+struct Accounting<'a> {
+    metrics: &'a Metrics,
+    head: String,
+    transport: Transport,
+    received: Instant,
+    done: bool,
+}
+
+impl Accounting<'_> {
+    fn finish(&mut self, status: &str) {
+        self.done = true;
+        self.metrics
+            .request_finished(&self.head, self.transport, status, self.received.elapsed());
+    }
+}
+
+impl Drop for Accounting<'_> {
+    fn drop(&mut self) {
+        if !self.done {
+            self.metrics.request_finished(
+                &self.head,
+                self.transport,
+                "CANCELLED",
+                self.received.elapsed(),
+            );
+        }
+    }
+}
+
+/// Run one request through validation, preparation and the batcher. `received` is when the
+/// transport got it; `transport_deadline` is a deadline the transport itself carries (gRPC's
+/// `grpc-timeout`), combined with the request's own.
+pub async fn infer<M: PolicyModel>(
+    state: &Arc<AppState<M>>,
+    req: pb::InferRequest,
+    transport: Transport,
+    received: Instant,
+    transport_deadline: Option<Instant>,
+) -> Answer {
+    let request_id = req.request_id.clone();
+    let mut acct = Accounting {
+        metrics: &state.metrics,
+        head: validate::head_name(&req.head, state.model.metadata()),
+        transport,
+        received,
+        done: false,
+    };
+    let mut timings = Timings::default();
+    let result = run(state, req, received, transport_deadline, &mut timings).await;
+    timings.total_s = received.elapsed().as_secs_f64();
+    let status = match &result {
+        Ok(_) => "OK",
+        Err(e) => e.code_name(),
+    };
+    if let Err(e) = &result {
+        tracing::debug!(request_id = %request_id, transport = transport.as_str(), code = status, error = %e.message, "request failed");
+    }
+    acct.finish(status);
+    Answer {
+        request_id,
+        head: acct.head.clone(),
+        result,
+        timings,
+    }
+}
+
+async fn run<M: PolicyModel>(
+    state: &Arc<AppState<M>>,
+    req: pb::InferRequest,
+    received: Instant,
+    transport_deadline: Option<Instant>,
+    timings: &mut Timings,
+) -> Result<InferResult, ServeError> {
+    if !state.is_warm() {
+        return Err(ServeError::unavailable(
+            "model is loading or warming up; retry shortly",
+        ));
+    }
+    let v = validate::request(req, state.model.metadata(), &state.limits, received)?;
+    let deadline = match (v.deadline, transport_deadline) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    };
+    let head = v.head.clone();
+    let model = state.model.clone();
+    // Decoding and resizing are CPU work: keep them off the async workers.
+    let prepared = tokio::task::spawn_blocking(move || model.prepare(&v.obs, &v.params))
+        .await
+        .map_err(|_| ServeError::internal("request preparation failed"))??;
+    if deadline.is_some_and(|d| d <= Instant::now()) {
+        return Err(ServeError::new(
+            Code::DeadlineExceeded,
+            "deadline passed during preprocessing; not run",
+        ));
+    }
+    let rx = state.batcher.submit(prepared, &head, deadline)?;
+    let done = rx
+        .await
+        .map_err(|_| ServeError::internal("the model thread dropped the request"))?;
+    timings.queue_s = done.queue_wait.as_secs_f64();
+    let r = done.result?;
+    timings.backbone_s = r.backbone_s;
+    timings.head_s = r.head_s;
+    Ok(r)
+}
+
+/// Parses gRPC's `grpc-timeout` header value (e.g. `150m`, `2S`) into a duration.
+pub fn parse_grpc_timeout(value: &str) -> Option<Duration> {
+    if value.len() < 2 || value.len() > 9 {
+        return None;
+    }
+    let (digits, unit) = value.split_at(value.len() - 1);
+    let n: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n.checked_mul(3600)?),
+        "M" => Duration::from_secs(n.checked_mul(60)?),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeout_units() {
+        assert_eq!(parse_grpc_timeout("150m"), Some(Duration::from_millis(150)));
+        assert_eq!(parse_grpc_timeout("2S"), Some(Duration::from_secs(2)));
+        assert_eq!(parse_grpc_timeout("1H"), Some(Duration::from_secs(3600)));
+        assert_eq!(parse_grpc_timeout("10u"), Some(Duration::from_micros(10)));
+        assert_eq!(parse_grpc_timeout("m"), None);
+        assert_eq!(parse_grpc_timeout("12x"), None);
+        assert_eq!(parse_grpc_timeout("1234567890S"), None);
+    }
+}
