@@ -48,10 +48,7 @@ impl Engine {
 
     /// One backbone pass over all requests, then each head over its rows. Results are in request
     /// order. Results do not depend on which other requests share the batch.
-    pub fn infer_batch(
-        &self,
-        _reqs: Vec<PreparedRequest>,
-    ) -> Vec<Result<InferResult, EngineError>> {
+    pub fn infer_batch(&self, _reqs: Vec<PreparedRequest>) -> Vec<Result<InferResult, EngineError>> {
         todo!()
     }
 

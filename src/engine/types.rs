@@ -8,11 +8,7 @@ use std::fmt;
 #[derive(Clone, Debug)]
 pub enum ImageData {
     /// Row-major uint8 RGB, `height x width x 3`.
-    Raw {
-        height: u32,
-        width: u32,
-        data: Vec<u8>,
-    },
+    Raw { height: u32, width: u32, data: Vec<u8> },
     /// JPEG or PNG file bytes.
     Encoded(Vec<u8>),
 }
@@ -79,22 +75,13 @@ pub struct EngineError {
 
 impl EngineError {
     pub fn invalid(message: impl Into<String>) -> Self {
-        Self {
-            code: ErrorCode::InvalidArgument,
-            message: message.into(),
-        }
+        Self { code: ErrorCode::InvalidArgument, message: message.into() }
     }
     pub fn not_found(message: impl Into<String>) -> Self {
-        Self {
-            code: ErrorCode::NotFound,
-            message: message.into(),
-        }
+        Self { code: ErrorCode::NotFound, message: message.into() }
     }
     pub fn internal(message: impl Into<String>) -> Self {
-        Self {
-            code: ErrorCode::Internal,
-            message: message.into(),
-        }
+        Self { code: ErrorCode::Internal, message: message.into() }
     }
 }
 
