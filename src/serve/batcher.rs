@@ -10,6 +10,7 @@
 
 use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -69,6 +70,10 @@ struct State<P> {
 struct Shared<P> {
     state: Mutex<State<P>>,
     cv: Condvar,
+    /// Open streaming sessions (gRPC `Infer` streams, websocket sessions). When every one of them
+    /// already has a request queued, nobody else is expected, so the batch closes without waiting
+    /// out the delay: a lone robot pays no batching latency.
+    sessions: AtomicUsize,
 }
 
 impl<P> Shared<P> {
@@ -104,6 +109,7 @@ impl<M: PolicyModel> Batcher<M> {
                 closed: false,
             }),
             cv: Condvar::new(),
+            sessions: AtomicUsize::new(0),
         });
         let mut workers = Vec::new();
         for i in 0..config.model_threads {
@@ -170,6 +176,17 @@ impl<M: PolicyModel> Batcher<M> {
         Ok(rx)
     }
 
+    /// A streaming session opened (see `Shared::sessions`).
+    pub fn session_opened(&self) {
+        self.shared.sessions.fetch_add(1, Ordering::SeqCst);
+    }
+
+    pub fn session_closed(&self) {
+        self.shared.sessions.fetch_sub(1, Ordering::SeqCst);
+        // A waiting batch may now hold a request from every remaining session.
+        self.shared.cv.notify_all();
+    }
+
     /// Requests waiting now.
     pub fn depth(&self) -> usize {
         self.shared.lock().jobs.len()
@@ -224,6 +241,10 @@ impl<M: PolicyModel> Worker<M> {
         }
         let close_at = st.jobs.front().map(|j| j.enqueued + self.max_delay)?;
         while st.jobs.len() < self.max_batch && !st.closed {
+            let sessions = self.shared.sessions.load(Ordering::SeqCst);
+            if sessions > 0 && st.jobs.len() >= sessions {
+                break;
+            }
             let now = Instant::now();
             if now >= close_at {
                 break;
@@ -480,6 +501,40 @@ mod tests {
         );
         assert!(took < Duration::from_secs(5));
         assert_eq!(model.batches.lock().unwrap().clone(), vec![vec![1, 2, 3]]);
+    }
+
+    #[test]
+    fn batch_closes_early_when_every_open_session_has_a_request_queued() {
+        let model = TestModel::new(false);
+        let b = start(&model, cfg(8, 10_000, 64));
+        b.session_opened();
+        let t0 = Instant::now();
+        let one = b.submit(1, "flow", None).unwrap();
+        assert_eq!(one.blocking_recv().unwrap().result.unwrap().batch_size, 1);
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "a lone session waited out the delay"
+        );
+        b.session_opened();
+        b.session_opened();
+        // Three sessions: two queued requests keep waiting, the third closes the batch.
+        let r1 = b.submit(2, "flow", None).unwrap();
+        let r2 = b.submit(3, "flow", None).unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+        let r3 = b.submit(4, "flow", None).unwrap();
+        for rx in [r1, r2, r3] {
+            assert_eq!(rx.blocking_recv().unwrap().result.unwrap().batch_size, 3);
+        }
+        assert!(t0.elapsed() < Duration::from_secs(5));
+        // A session closing lets a batch that already has everyone else's request go.
+        let r4 = b.submit(5, "flow", None).unwrap();
+        let r5 = b.submit(6, "flow", None).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+        b.session_closed();
+        for rx in [r4, r5] {
+            assert_eq!(rx.blocking_recv().unwrap().result.unwrap().batch_size, 2);
+        }
+        assert!(t0.elapsed() < Duration::from_secs(5));
     }
 
     #[test]

@@ -48,7 +48,7 @@ struct StreamGuard<M: PolicyModel>(Arc<AppState<M>>);
 
 impl<M: PolicyModel> Drop for StreamGuard<M> {
     fn drop(&mut self) {
-        self.0.metrics.stream_closed(Transport::Grpc);
+        self.0.session_closed(Transport::Grpc);
     }
 }
 
@@ -65,7 +65,7 @@ impl<M: PolicyModel> PolicyService for GrpcPolicy<M> {
     ) -> Result<Response<ResponseStream>, Status> {
         let inbound = request.into_inner();
         let state = self.state.clone();
-        state.metrics.stream_opened(Transport::Grpc);
+        state.session_opened(Transport::Grpc);
         let guard = StreamGuard(state.clone());
 
         // On shutdown the stream stops reading new requests; those already read are answered.

@@ -302,14 +302,14 @@ async fn upgrade<M: PolicyModel>(
 }
 
 async fn session<M: PolicyModel>(mut socket: WebSocket, state: Arc<AppState<M>>) {
-    state.metrics.stream_opened(Transport::Websocket);
-    struct Closed<'a>(&'a super::metrics::Metrics);
-    impl Drop for Closed<'_> {
+    state.session_opened(Transport::Websocket);
+    struct Closed<'a, M: PolicyModel>(&'a AppState<M>);
+    impl<M: PolicyModel> Drop for Closed<'_, M> {
         fn drop(&mut self) {
-            self.0.stream_closed(Transport::Websocket);
+            self.0.session_closed(Transport::Websocket);
         }
     }
-    let _closed = Closed(&state.metrics);
+    let _closed = Closed(&state);
 
     if socket
         .send(Message::Binary(metadata_frame(&state).into()))

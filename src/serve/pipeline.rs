@@ -66,6 +66,18 @@ impl<M: PolicyModel> AppState<M> {
         self.draining.store(true, Ordering::SeqCst);
     }
 
+    /// A streaming session (gRPC `Infer` stream or websocket) opened: counted in metrics and by
+    /// the batcher's early-close rule.
+    pub fn session_opened(&self, transport: Transport) {
+        self.metrics.stream_opened(transport);
+        self.batcher.session_opened();
+    }
+
+    pub fn session_closed(&self, transport: Transport) {
+        self.metrics.stream_closed(transport);
+        self.batcher.session_closed();
+    }
+
     pub fn max_message_bytes(&self) -> usize {
         self.limits.max_message_bytes
     }

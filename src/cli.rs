@@ -1,0 +1,319 @@
+//! Command line: `imle-vla <command>`. Every serve flag can also come from the environment
+//! (`IMLE_VLA_*`) or a TOML file (`--config`); flags and environment win over the file, the file
+//! over built-in defaults.
+
+use std::net::IpAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use serde::Deserialize;
+
+use imle_vla::serve::{BatcherConfig, Limits, ServeConfig, TlsFiles};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "imle-vla",
+    version,
+    about = "Inference server for pi0.5-style VLA policies (cIMLE and flow heads)"
+)]
+pub struct Cli {
+    /// Log format.
+    #[arg(long, global = true, env = "IMLE_VLA_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve a checkpoint over gRPC, HTTP and the openpi websocket.
+    Serve(ServeArgs),
+    /// Load benchmark: 1/4/8/16 robots over loopback gRPC, batching on and off.
+    BenchServe(BenchServeArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// TOML file with any of the options below (snake_case keys, e.g. `grpc_port = 50051`).
+    #[arg(long, env = "IMLE_VLA_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Checkpoint directory (default: the built-in model).
+    #[arg(long, env = "IMLE_VLA_CHECKPOINT")]
+    pub checkpoint: Option<PathBuf>,
+    /// Separate safetensors file for the cIMLE head.
+    #[arg(long, env = "IMLE_VLA_CIMLE_WEIGHTS")]
+    pub cimle_weights: Option<PathBuf>,
+    /// Address to listen on [default: 0.0.0.0].
+    #[arg(long, env = "IMLE_VLA_HOST")]
+    pub host: Option<IpAddr>,
+    /// gRPC port [default: 50051].
+    #[arg(long, env = "IMLE_VLA_GRPC_PORT")]
+    pub grpc_port: Option<u16>,
+    /// HTTP port: /healthz, /readyz, /metrics, /v1/* [default: 8080].
+    #[arg(long, env = "IMLE_VLA_HTTP_PORT")]
+    pub http_port: Option<u16>,
+    /// openpi websocket port [default: 8000].
+    #[arg(long, env = "IMLE_VLA_WS_PORT")]
+    pub ws_port: Option<u16>,
+    /// Most requests per backbone pass; 1 turns batching off [default: 16].
+    #[arg(long, env = "IMLE_VLA_MAX_BATCH_SIZE")]
+    pub max_batch_size: Option<usize>,
+    /// Longest a request waits for others to join its batch, microseconds [default: 2000].
+    #[arg(long, env = "IMLE_VLA_MAX_QUEUE_DELAY_US")]
+    pub max_queue_delay_us: Option<u64>,
+    /// Most queued requests; more are refused with RESOURCE_EXHAUSTED [default: 256].
+    #[arg(long, env = "IMLE_VLA_QUEUE_CAPACITY")]
+    pub queue_capacity: Option<usize>,
+    /// Dedicated model threads [default: 1].
+    #[arg(long, env = "IMLE_VLA_MODEL_THREADS")]
+    pub model_threads: Option<usize>,
+    /// Largest gRPC message / websocket frame, bytes [default: 16777216].
+    #[arg(long, env = "IMLE_VLA_MAX_MESSAGE_BYTES")]
+    pub max_message_bytes: Option<usize>,
+    /// Require this API key on every transport (gRPC `authorization`, HTTP `Authorization`,
+    /// websocket `Authorization: Api-Key <key>`).
+    #[arg(long, env = "IMLE_VLA_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+    /// Read the API key from this file (first line).
+    #[arg(long, env = "IMLE_VLA_API_KEY_FILE", conflicts_with = "api_key")]
+    pub api_key_file: Option<PathBuf>,
+    /// Also require the API key on /healthz, /readyz, /metrics and gRPC health/reflection.
+    #[arg(long, env = "IMLE_VLA_PROTECT_HEALTH")]
+    pub protect_health: bool,
+    /// PEM certificate chain for TLS on the gRPC port.
+    #[arg(long, env = "IMLE_VLA_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key for TLS on the gRPC port.
+    #[arg(long, env = "IMLE_VLA_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
+    /// After SIGTERM, how long readiness reports 503 before streams are closed, ms [default: 0].
+    #[arg(long, env = "IMLE_VLA_DRAIN_DELAY_MS")]
+    pub drain_delay_ms: Option<u64>,
+    /// Longest wait for in-flight work at shutdown, seconds [default: 30].
+    #[arg(long, env = "IMLE_VLA_SHUTDOWN_GRACE_S")]
+    pub shutdown_grace_s: Option<u64>,
+}
+
+/// The `--config` file: the same options, all optional.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FileConfig {
+    pub checkpoint: Option<PathBuf>,
+    pub cimle_weights: Option<PathBuf>,
+    pub host: Option<IpAddr>,
+    pub grpc_port: Option<u16>,
+    pub http_port: Option<u16>,
+    pub ws_port: Option<u16>,
+    pub max_batch_size: Option<usize>,
+    pub max_queue_delay_us: Option<u64>,
+    pub queue_capacity: Option<usize>,
+    pub model_threads: Option<usize>,
+    pub max_message_bytes: Option<usize>,
+    pub api_key: Option<String>,
+    pub api_key_file: Option<PathBuf>,
+    pub protect_health: Option<bool>,
+    pub tls_cert: Option<PathBuf>,
+    pub tls_key: Option<PathBuf>,
+    pub drain_delay_ms: Option<u64>,
+    pub shutdown_grace_s: Option<u64>,
+}
+
+/// Everything `serve` needs after merging flags, environment, file and defaults.
+#[derive(Debug)]
+pub struct ResolvedServe {
+    pub checkpoint: Option<PathBuf>,
+    pub cimle_weights: Option<PathBuf>,
+    pub config: ServeConfig,
+}
+
+fn read_key_file(path: &Path) -> anyhow::Result<String> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("reading API key file {}", path.display()))?;
+    let key = text.lines().next().unwrap_or("").trim().to_string();
+    anyhow::ensure!(!key.is_empty(), "API key file {} is empty", path.display());
+    Ok(key)
+}
+
+impl ServeArgs {
+    pub fn resolve(self) -> anyhow::Result<ResolvedServe> {
+        let file = match &self.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p)
+                    .with_context(|| format!("reading {}", p.display()))?;
+                toml::from_str::<FileConfig>(&text)
+                    .with_context(|| format!("parsing {}", p.display()))?
+            }
+            None => FileConfig::default(),
+        };
+        let d = ServeConfig::default();
+        let db = BatcherConfig::default();
+        let dl = Limits::default();
+        let api_key = match (self.api_key, self.api_key_file) {
+            (Some(k), _) => Some(k),
+            (None, Some(f)) => Some(read_key_file(&f)?),
+            (None, None) => match (file.api_key, file.api_key_file) {
+                (Some(k), _) => Some(k),
+                (None, Some(f)) => Some(read_key_file(&f)?),
+                (None, None) => None,
+            },
+        };
+        let tls = match (
+            self.tls_cert.or(file.tls_cert),
+            self.tls_key.or(file.tls_key),
+        ) {
+            (Some(cert), Some(key)) => Some(TlsFiles { cert, key }),
+            (None, None) => None,
+            _ => anyhow::bail!("TLS needs both a certificate and a key"),
+        };
+        let max_batch_size = self
+            .max_batch_size
+            .or(file.max_batch_size)
+            .unwrap_or(db.max_batch_size);
+        anyhow::ensure!(max_batch_size >= 1, "max_batch_size must be at least 1");
+        let queue_capacity = self
+            .queue_capacity
+            .or(file.queue_capacity)
+            .unwrap_or(db.queue_capacity);
+        anyhow::ensure!(queue_capacity >= 1, "queue_capacity must be at least 1");
+        let config = ServeConfig {
+            host: self.host.or(file.host).unwrap_or(d.host),
+            grpc_port: self.grpc_port.or(file.grpc_port).unwrap_or(d.grpc_port),
+            http_port: self.http_port.or(file.http_port).unwrap_or(d.http_port),
+            ws_port: self.ws_port.or(file.ws_port).unwrap_or(d.ws_port),
+            batcher: BatcherConfig {
+                max_batch_size,
+                max_queue_delay: self
+                    .max_queue_delay_us
+                    .or(file.max_queue_delay_us)
+                    .map(Duration::from_micros)
+                    .unwrap_or(db.max_queue_delay),
+                queue_capacity,
+                model_threads: self
+                    .model_threads
+                    .or(file.model_threads)
+                    .unwrap_or(db.model_threads)
+                    .max(1),
+            },
+            limits: Limits {
+                max_message_bytes: self
+                    .max_message_bytes
+                    .or(file.max_message_bytes)
+                    .unwrap_or(dl.max_message_bytes),
+                ..dl
+            },
+            api_key,
+            protect_health: self.protect_health || file.protect_health.unwrap_or(false),
+            grpc_tls: tls,
+            drain_delay: self
+                .drain_delay_ms
+                .or(file.drain_delay_ms)
+                .map(Duration::from_millis)
+                .unwrap_or(d.drain_delay),
+            shutdown_grace: self
+                .shutdown_grace_s
+                .or(file.shutdown_grace_s)
+                .map(Duration::from_secs)
+                .unwrap_or(d.shutdown_grace),
+        };
+        Ok(ResolvedServe {
+            checkpoint: self.checkpoint.or(file.checkpoint),
+            cimle_weights: self.cimle_weights.or(file.cimle_weights),
+            config,
+        })
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct BenchServeArgs {
+    /// Checkpoint directory (default: the built-in model).
+    #[arg(long, env = "IMLE_VLA_CHECKPOINT")]
+    pub checkpoint: Option<PathBuf>,
+    /// Robot counts to run.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
+    pub robots: Vec<usize>,
+    /// Measured seconds per robot count.
+    #[arg(long, default_value_t = 10.0)]
+    pub seconds: f64,
+    /// Heads to measure.
+    #[arg(long, value_delimiter = ',', default_value = "cimle,flow")]
+    pub heads: Vec<String>,
+    /// Batch size with batching on (the comparison runs with 1).
+    #[arg(long, default_value_t = 16)]
+    pub max_batch_size: usize,
+    #[arg(long, default_value_t = 2000)]
+    pub max_queue_delay_us: u64,
+    /// Only run with batching on.
+    #[arg(long)]
+    pub no_compare: bool,
+    /// Drive the deterministic stand-in model with this simulated cost per batch (ms) instead of
+    /// a checkpoint: measures the server alone.
+    #[arg(long, hide = true)]
+    pub fake_batch_ms: Option<f64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> ServeArgs {
+        let mut v = vec!["imle-vla", "serve"];
+        v.extend_from_slice(args);
+        match Cli::parse_from(v).command {
+            Command::Serve(a) => a,
+            _ => unreachable!(),
+        }
+    }
+
+    #[test]
+    fn defaults_are_the_documented_ones() {
+        let r = parse(&[]).resolve().unwrap();
+        assert_eq!(r.config.grpc_port, 50051);
+        assert_eq!(r.config.http_port, 8080);
+        assert_eq!(r.config.ws_port, 8000);
+        assert_eq!(r.config.host.to_string(), "0.0.0.0");
+        assert!(r.checkpoint.is_none());
+        assert!(r.config.api_key.is_none());
+    }
+
+    #[test]
+    fn flags_override_the_file_and_the_file_overrides_defaults() {
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dir.path().join("serve.toml");
+        let key = dir.path().join("key.txt");
+        std::fs::write(&key, "from-file\n").unwrap();
+        std::fs::write(&cfg, format!("grpc_port = 6000\nhttp_port = 6001\nmax_queue_delay_us = 500\napi_key_file = {key:?}\n"))
+            .unwrap();
+        let r = parse(&["--config", cfg.to_str().unwrap(), "--http-port", "7001"])
+            .resolve()
+            .unwrap();
+        assert_eq!(r.config.grpc_port, 6000);
+        assert_eq!(r.config.http_port, 7001);
+        assert_eq!(r.config.batcher.max_queue_delay, Duration::from_micros(500));
+        assert_eq!(r.config.api_key.as_deref(), Some("from-file"));
+        let r = parse(&["--config", cfg.to_str().unwrap(), "--api-key", "flag"])
+            .resolve()
+            .unwrap();
+        assert_eq!(r.config.api_key.as_deref(), Some("flag"));
+    }
+
+    #[test]
+    fn bad_values_are_refused() {
+        assert!(parse(&["--max-batch-size", "0"]).resolve().is_err());
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dir.path().join("bad.toml");
+        std::fs::write(&cfg, "grpc_prot = 1\n").unwrap();
+        let e = parse(&["--config", cfg.to_str().unwrap()])
+            .resolve()
+            .unwrap_err();
+        assert!(format!("{e:#}").contains("grpc_prot"), "{e:#}");
+        assert!(Cli::try_parse_from(["imle-vla", "serve", "--tls-cert", "a.pem"]).is_err());
+    }
+}
