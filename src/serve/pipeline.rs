@@ -199,6 +199,17 @@ impl Drop for Accounting<'_> {
     }
 }
 
+/// The head label for metrics: a known head name, else "unknown" (client-chosen strings must not
+/// create unbounded label values).
+pub fn metric_head(requested: &str, meta: &crate::engine::ModelMetadata) -> String {
+    let head = validate::head_name(requested, meta);
+    if meta.heads.iter().any(|h| h.name == head) {
+        head
+    } else {
+        "unknown".to_string()
+    }
+}
+
 /// Run one request through validation, preparation and the batcher. `received` is when the
 /// transport got it; `transport_deadline` is a deadline the transport itself carries (gRPC's
 /// `grpc-timeout`), combined with the request's own.
@@ -212,7 +223,7 @@ pub async fn infer<M: PolicyModel>(
     let request_id = req.request_id.clone();
     let mut acct = Accounting {
         metrics: &state.metrics,
-        head: validate::head_name(&req.head, state.model.metadata()),
+        head: metric_head(&req.head, state.model.metadata()),
         transport,
         received,
         done: false,
