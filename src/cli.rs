@@ -38,6 +38,23 @@ pub enum Command {
     Serve(ServeArgs),
     /// Load benchmark: 1/4/8/16 robots over loopback gRPC, batching on and off.
     BenchServe(BenchServeArgs),
+    /// Write the built-in demo checkpoint to DIR.
+    InitDemo { dir: PathBuf },
+    /// Benchmark backbone, flow-10 and cIMLE on one model (a preset name or a checkpoint dir).
+    Bench {
+        #[arg(long, default_value = "small-droid")]
+        config: String,
+        #[arg(long, value_delimiter = ',', default_value = "1,8")]
+        batch: Vec<usize>,
+        #[arg(long, default_value_t = 10)]
+        iters: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        #[arg(long, default_value_t = 2)]
+        cameras: usize,
+        #[arg(long, default_value_t = 40)]
+        tokens: usize,
+    },
 }
 
 #[derive(Debug, Args)]
@@ -233,9 +250,10 @@ impl ServeArgs {
 
 #[derive(Debug, Args)]
 pub struct BenchServeArgs {
-    /// Checkpoint directory (default: the built-in model).
-    #[arg(long, env = "IMLE_VLA_CHECKPOINT")]
-    pub checkpoint: Option<PathBuf>,
+    /// What to serve: `demo` (the built-in model), a size preset with random weights (`tiny`,
+    /// `small-droid`, ...), or a checkpoint directory.
+    #[arg(long, default_value = "demo")]
+    pub model: String,
     /// Robot counts to run.
     #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
     pub robots: Vec<usize>,

@@ -19,32 +19,56 @@ fn init_logs(format: LogFormat) {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_target(false);
+        .with_target(false)
+        .with_writer(std::io::stderr);
     match format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().flatten_event(true).init(),
     }
 }
 
-/// The checkpoint to load: the given directory, or the built-in model.
+/// The checkpoint to load: the given directory, or the built-in model, written once per crate
+/// version into the user's cache directory (or the temp directory) and reused after that.
 fn checkpoint_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
-    match given {
-        Some(dir) => Ok(dir),
-        // Until the built-in model (engine::demo) is on main, a directory is required.
-        None => anyhow::bail!(
-            "--checkpoint DIR is required (the built-in model is not available in this build)"
-        ),
+    if let Some(dir) = given {
+        return Ok(dir);
     }
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(std::env::temp_dir);
+    let dir = base
+        .join("imle-vla")
+        .join(format!("demo-{}", env!("CARGO_PKG_VERSION")));
+    if !dir.join("config.json").is_file() {
+        // Write beside and rename, so an interrupted write never looks complete.
+        let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
+        imle_vla::engine::demo::write_demo_checkpoint(&tmp)
+            .context("writing the built-in model")?;
+        if std::fs::rename(&tmp, &dir).is_err() {
+            // Another process won the race; use its copy.
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        tracing::info!(dir = %dir.display(), "wrote the built-in demo model");
+    }
+    Ok(dir)
 }
 
 async fn load_engine(dir: PathBuf, cimle_weights: Option<PathBuf>) -> anyhow::Result<Arc<Engine>> {
     let t0 = std::time::Instant::now();
     let engine = tokio::task::spawn_blocking(move || {
-        Engine::load(&dir, EngineOptions { cimle_weights })
-            .with_context(|| format!("loading {}", dir.display()))
+        let opts = EngineOptions {
+            cimle_weights,
+            ..EngineOptions::default()
+        };
+        Engine::load(&dir, opts).with_context(|| format!("loading {}", dir.display()))
     })
     .await??;
-    tracing::info!(model = %engine.metadata().model_id, seconds = t0.elapsed().as_secs_f64(), "checkpoint loaded");
+    tracing::info!(
+        model = %engine.metadata().model_id,
+        seconds = t0.elapsed().as_secs_f64(),
+        "checkpoint loaded"
+    );
     Ok(Arc::new(engine))
 }
 
@@ -55,15 +79,36 @@ async fn serve_cmd(args: ServeArgs) -> anyhow::Result<()> {
     serve::run(resolved.config, engine).await
 }
 
+struct RemoveOnDrop(PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
     if let Some(ms) = args.fake_batch_ms {
-        let model = Arc::new(
-            serve::testing::FakeModel::new()
-                .with_cost(Duration::from_secs_f64(ms / 1e3), Duration::ZERO),
-        );
+        let cost = Duration::from_secs_f64(ms / 1e3);
+        let model = Arc::new(serve::testing::FakeModel::new().with_cost(cost, Duration::ZERO));
         return bench_suite(model, &args).await;
     }
-    let dir = checkpoint_dir(args.checkpoint.clone())?;
+    let path = PathBuf::from(&args.model);
+    let mut _cleanup = None;
+    let dir = if path.is_dir() {
+        path
+    } else if args.model == "demo" {
+        checkpoint_dir(None)?
+    } else {
+        let tmp = std::env::temp_dir().join(format!(
+            "imle-vla-bench-{}-{}",
+            args.model,
+            std::process::id()
+        ));
+        loadgen::write_preset_checkpoint(&tmp, &args.model)?;
+        _cleanup = Some(RemoveOnDrop(tmp.clone()));
+        tmp
+    };
     let engine = load_engine(dir, None).await?;
     bench_suite(engine, &args).await
 }
@@ -89,13 +134,8 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
                 flow_steps: None,
             };
             let reports = loadgen::run_suite(model.clone(), batcher, &args.robots, base).await?;
-            println!(
-                "{}",
-                loadgen::format_table(
-                    &format!("head={head} {label} (max_batch_size={max_batch_size})"),
-                    &reports
-                )
-            );
+            let title = format!("head={head} {label} (max_batch_size={max_batch_size})");
+            println!("{}", loadgen::format_table(&title, &reports));
         }
     }
     Ok(())
@@ -112,6 +152,24 @@ fn main() -> anyhow::Result<()> {
         match cli.command {
             Command::Serve(args) => serve_cmd(args).await,
             Command::BenchServe(args) => bench_serve_cmd(args).await,
+            Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
+            Command::Bench {
+                config,
+                batch,
+                iters,
+                warmup,
+                cameras,
+                tokens,
+            } => imle_vla::bench::run(
+                &config,
+                &imle_vla::bench::BenchOptions {
+                    batches: batch,
+                    iters,
+                    warmup,
+                    cameras,
+                    tokens,
+                },
+            ),
         }
     })
 }

@@ -42,6 +42,22 @@ pub struct LoadReport {
     pub server_ms: f64,
 }
 
+/// Writes a checkpoint of a size preset (`tiny`, `small-droid`, ...) with deterministic random
+/// weights, the demo tokenizer and norm stats: for measuring speed, which does not depend on
+/// the weights' values.
+pub fn write_preset_checkpoint(dir: &std::path::Path, preset: &str) -> anyhow::Result<()> {
+    use crate::engine::{demo, CheckpointConfig, ModelSpec};
+    let cfg = crate::model::Pi05Config::preset(preset)
+        .with_context(|| format!("unknown model preset `{preset}`"))?;
+    demo::write_demo_checkpoint(dir)?;
+    let weights = demo::random_weights(&cfg, 0)?;
+    let mut ck = CheckpointConfig::load(dir)?;
+    candle_core::safetensors::save(&weights, dir.join(&ck.weights))?;
+    ck.model = ModelSpec::Preset(preset.to_string());
+    ck.model_id = format!("{preset}-random");
+    ck.save(dir)
+}
+
 /// A request matching the model: every required camera as a raw view of the model's size, zero
 /// state, a fixed prompt.
 pub fn template_request(meta: &pb::Metadata) -> pb::InferRequest {
