@@ -66,7 +66,7 @@ fn request(meta: &ModelMetadata, k: u64) -> pb::InferRequest {
             .map(|j| ((k as f32) * 0.1 + j as f32 * 0.05).sin())
             .collect(),
         prompt: format!("pick up object {}", k % 5),
-        head: if k % 2 == 0 { "flow" } else { "cimle" }.into(),
+        head: if k.is_multiple_of(2) { "flow" } else { "cimle" }.into(),
         noise: Some(pb::infer_request::Noise::Seed(1000 + k)),
         ..Default::default()
     }
