@@ -105,10 +105,10 @@ pub struct ServeArgs {
     /// Also require the API key on /healthz, /readyz, /metrics and gRPC health/reflection.
     #[arg(long, env = "IMLE_VLA_PROTECT_HEALTH")]
     pub protect_health: bool,
-    /// PEM certificate chain for TLS on the gRPC port.
+    /// PEM certificate chain: serve TLS on the gRPC, HTTP and websocket ports.
     #[arg(long, env = "IMLE_VLA_TLS_CERT", requires = "tls_key")]
     pub tls_cert: Option<PathBuf>,
-    /// PEM private key for TLS on the gRPC port.
+    /// PEM private key for `--tls-cert`.
     #[arg(long, env = "IMLE_VLA_TLS_KEY", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
     /// After SIGTERM, how long readiness reports 503 before streams are closed, ms [default: 0].
@@ -228,7 +228,7 @@ impl ServeArgs {
             },
             api_key,
             protect_health: self.protect_health || file.protect_health.unwrap_or(false),
-            grpc_tls: tls,
+            tls,
             drain_delay: self
                 .drain_delay_ms
                 .or(file.drain_delay_ms)

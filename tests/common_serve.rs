@@ -90,3 +90,9 @@ pub async fn channel(addr: SocketAddr) -> Channel {
         .await
         .expect("grpc connect")
 }
+
+pub async fn client_try(
+    addr: SocketAddr,
+) -> Result<PolicyServiceClient<Channel>, tonic::transport::Error> {
+    PolicyServiceClient::connect(format!("http://{addr}")).await
+}

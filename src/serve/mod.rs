@@ -22,6 +22,7 @@ pub mod openpi_ws;
 pub mod pipeline;
 #[doc(hidden)]
 pub mod testing;
+pub mod tls;
 pub mod validate;
 
 /// Code generated from `proto/imle_vla/v1/policy.proto`.
@@ -77,8 +78,8 @@ pub struct ServeConfig {
     pub api_key: Option<String>,
     /// Require the API key on health, readiness and metrics too.
     pub protect_health: bool,
-    /// TLS for the gRPC port (rustls).
-    pub grpc_tls: Option<TlsFiles>,
+    /// TLS (rustls) for all three ports: gRPC, HTTP and the websocket (wss).
+    pub tls: Option<TlsFiles>,
     /// Time between readiness going 503 and streams being asked to finish.
     pub drain_delay: Duration,
     /// Longest wait for in-flight work at shutdown.
@@ -96,7 +97,7 @@ impl Default for ServeConfig {
             limits: Limits::default(),
             api_key: None,
             protect_health: false,
-            grpc_tls: None,
+            tls: None,
             drain_delay: Duration::ZERO,
             shutdown_grace: Duration::from_secs(30),
         }
@@ -218,6 +219,35 @@ async fn bind(host: IpAddr, port: u16, what: &str) -> anyhow::Result<TcpListener
         .with_context(|| format!("binding the {what} port {host}:{port}"))
 }
 
+type ServeTask = JoinHandle<std::io::Result<()>>;
+
+fn spawn_axum(
+    listener: TcpListener,
+    app: axum::Router,
+    tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
+    stop: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<ServeTask> {
+    Ok(match tls {
+        None => {
+            // Small request/response frames: Nagle's algorithm would add delay.
+            let listener = listener.tap_io(|tcp| drop(tcp.set_nodelay(true)));
+            tokio::spawn(
+                axum::serve(listener, app)
+                    .with_graceful_shutdown(stop)
+                    .into_future(),
+            )
+        }
+        Some(cfg) => {
+            let listener = tls::TlsListener::new(listener, cfg)?;
+            tokio::spawn(
+                axum::serve(listener, app)
+                    .with_graceful_shutdown(stop)
+                    .into_future(),
+            )
+        }
+    })
+}
+
 /// Binds every port, starts serving, and warms the model in the background.
 pub async fn start<M: PolicyModel>(
     config: ServeConfig,
@@ -269,7 +299,7 @@ pub async fn start<M: PolicyModel>(
 
     // gRPC.
     let mut builder = tonic::transport::Server::builder();
-    if let Some(tls) = &config.grpc_tls {
+    if let Some(tls) = &config.tls {
         let cert =
             std::fs::read(&tls.cert).with_context(|| format!("reading {}", tls.cert.display()))?;
         let key =
@@ -303,28 +333,23 @@ pub async fn start<M: PolicyModel>(
     let grpc_task =
         tokio::spawn(router.serve_with_incoming_shutdown(incoming, stopped(&servers_stop_rx)));
 
-    // HTTP.
+    // HTTP and the openpi websocket, plain or over rustls.
+    let rustls_config = config.tls.as_ref().map(tls::server_config).transpose()?;
     let http_app = http::router(state.clone());
-    let http_task = tokio::spawn(
-        axum::serve(
-            http_listener.tap_io(|tcp| drop(tcp.set_nodelay(true))),
-            http_app,
-        )
-        .with_graceful_shutdown(stopped(&servers_stop_rx))
-        .into_future(),
-    );
-
-    // openpi websocket.
+    let http_task = spawn_axum(
+        http_listener,
+        http_app,
+        rustls_config.clone(),
+        stopped(&servers_stop_rx),
+    )?;
     let sessions = Sessions::new();
     let ws_app = openpi_ws::router(state.clone(), sessions.clone());
-    let ws_task = tokio::spawn(
-        axum::serve(
-            ws_listener.tap_io(|tcp| drop(tcp.set_nodelay(true))),
-            ws_app,
-        )
-        .with_graceful_shutdown(stopped(&servers_stop_rx))
-        .into_future(),
-    );
+    let ws_task = spawn_axum(
+        ws_listener,
+        ws_app,
+        rustls_config,
+        stopped(&servers_stop_rx),
+    )?;
 
     // Warm-up off the async workers; readiness follows it.
     let (trigger, mut trigger_rx) = watch::channel(false);
