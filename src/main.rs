@@ -120,6 +120,13 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
     }
     println!("model: {}", model.metadata().model_id);
     for head in &args.heads {
+        let m = model.clone();
+        let h = head.clone();
+        let alone = tokio::task::spawn_blocking(move || loadgen::engine_alone_p50_ms(&*m, &h, 30))
+            .await??;
+        println!(
+            "head={head} engine alone (prepare + batch of 1, two 224x224 views): p50 {alone:.2} ms"
+        );
         for (label, max_batch_size) in &settings {
             let batcher = BatcherConfig {
                 max_batch_size: *max_batch_size,
@@ -141,7 +148,21 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
     Ok(())
 }
 
+/// An empty `IMLE_VLA_*` variable means "not set" (container templates often pass empty ones);
+/// clap would otherwise fail to parse it.
+fn drop_empty_env() {
+    let empty: Vec<_> = std::env::vars_os()
+        .filter(|(k, v)| k.to_str().is_some_and(|k| k.starts_with("IMLE_VLA_")) && v.is_empty())
+        .map(|(k, _)| k)
+        .collect();
+    for k in empty {
+        // Single-threaded here: before the runtime or any thread starts.
+        std::env::remove_var(k);
+    }
+}
+
 fn main() -> anyhow::Result<()> {
+    drop_empty_env();
     let cli = Cli::parse();
     init_logs(cli.log_format);
     let runtime = tokio::runtime::Builder::new_multi_thread()

@@ -61,7 +61,9 @@ pub fn write_preset_checkpoint(dir: &std::path::Path, preset: &str) -> anyhow::R
 /// A request matching the model: every required camera as a raw view of the model's size, zero
 /// state, a fixed prompt.
 pub fn template_request(meta: &pb::Metadata) -> pb::InferRequest {
-    let (h, w) = (meta.image_height.max(1), meta.image_width.max(1));
+    // Robots send 224x224 views (openpi's DROID client pads and resizes to that); the engine
+    // resizes to its own input size, so that cost is part of every request.
+    let (h, w) = (224u32, 224u32);
     let images = meta
         .required_cameras
         .iter()
@@ -211,6 +213,48 @@ pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadRepo
         model_ms: model_ms / n.max(1) as f64,
         server_ms: server_ms / n.max(1) as f64,
     })
+}
+
+/// The engine's own time for the benchmark request, without any server: `prepare` plus a batch
+/// of one, `iters` times; returns the median in ms. The served p50 minus this is what the server
+/// adds (transport, validation, queueing).
+pub fn engine_alone_p50_ms<M: PolicyModel>(
+    model: &M,
+    head: &str,
+    iters: usize,
+) -> anyhow::Result<f64> {
+    let meta = metadata_pb(model.metadata());
+    let mut req = template_request(&meta);
+    req.head = head.to_string();
+    let mut times = Vec::with_capacity(iters);
+    for k in 0..iters + 2 {
+        let mut r = req.clone();
+        r.noise = Some(pb::infer_request::Noise::Seed(k as u64));
+        let t0 = Instant::now();
+        let v = super::validate::request(r, model.metadata(), &super::Limits::default(), t0)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let p = model
+            .prepare(&v.obs, &v.params)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let out = model.infer_batch(vec![p]).pop().context("no result")?;
+        out.map_err(|e| anyhow::anyhow!("{e}"))?;
+        if k >= 2 {
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(percentile(&times, 0.5))
+}
+
+/// The parts of the wire metadata the template needs.
+fn metadata_pb(m: &crate::engine::ModelMetadata) -> pb::Metadata {
+    pb::Metadata {
+        required_cameras: m.required_cameras.clone(),
+        image_height: m.image_height as u32,
+        image_width: m.image_width as u32,
+        state_dim: m.state_dim as u32,
+        ..Default::default()
+    }
 }
 
 /// Starts an in-process server on loopback with `batcher`, drives it with each robot count,
