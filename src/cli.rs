@@ -83,7 +83,8 @@ pub struct ServeArgs {
     /// Most requests per backbone pass; 1 turns batching off [default: 16].
     #[arg(long, env = "IMLE_VLA_MAX_BATCH_SIZE")]
     pub max_batch_size: Option<usize>,
-    /// Longest a request waits for others to join its batch, microseconds [default: 2000].
+    /// Longest a forming batch waits for more requests once the model is free, microseconds
+    /// (closes earlier when full or when every open stream has a request queued) [default: 5000].
     #[arg(long, env = "IMLE_VLA_MAX_QUEUE_DELAY_US")]
     pub max_queue_delay_us: Option<u64>,
     /// Most queued requests; more are refused with RESOURCE_EXHAUSTED [default: 256].
@@ -266,7 +267,7 @@ pub struct BenchServeArgs {
     /// Batch size with batching on (the comparison runs with 1).
     #[arg(long, default_value_t = 16)]
     pub max_batch_size: usize,
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 5000)]
     pub max_queue_delay_us: u64,
     /// Only run with batching on.
     #[arg(long)]

@@ -1,9 +1,12 @@
 //! The batcher: one bounded queue for every transport, batches formed by size or delay, model work
 //! on dedicated OS threads.
 //!
-//! A batch closes when it holds `max_batch_size` requests or when its oldest request has waited
-//! `max_queue_delay`, whichever comes first. While a batch runs, new requests wait in the queue, so
-//! under load the next batch is usually full at once. Before a batch runs, requests whose client has
+//! A batch closes when it holds `max_batch_size` requests, when every open streaming session has a
+//! request in it (nobody else is expected, so a lone robot pays no batching delay), or
+//! `max_queue_delay` after a model thread started forming it, whichever comes first. The window
+//! opens when the model thread is free, not when the oldest request arrived: robots whose previous
+//! chunk was just delivered then still join the next batch, instead of the fleet splitting into
+//! groups that take turns (closed-loop clients otherwise settle into half-size batches). Before a batch runs, requests whose client has
 //! gone away are dropped silently (their slot is free again) and requests whose deadline passed are
 //! answered DEADLINE_EXCEEDED without running. Each request has its own oneshot channel, so a result
 //! can only reach the task that submitted it.
@@ -27,7 +30,7 @@ use crate::engine::InferResult;
 pub struct BatcherConfig {
     /// Most requests per backbone pass; 1 turns batching off.
     pub max_batch_size: usize,
-    /// How long the oldest queued request may wait for others to join its batch.
+    /// How long a forming batch waits for more requests once a model thread is free for it.
     pub max_queue_delay: Duration,
     /// Most requests waiting (not counting the batch being run); more are refused at once.
     pub queue_capacity: usize,
@@ -39,7 +42,7 @@ impl Default for BatcherConfig {
     fn default() -> Self {
         Self {
             max_batch_size: 16,
-            max_queue_delay: Duration::from_micros(2000),
+            max_queue_delay: Duration::from_micros(5000),
             queue_capacity: 256,
             model_threads: 1,
         }
@@ -239,7 +242,7 @@ impl<M: PolicyModel> Worker<M> {
             }
             st = self.shared.cv.wait(st).unwrap_or_else(|e| e.into_inner());
         }
-        let close_at = st.jobs.front().map(|j| j.enqueued + self.max_delay)?;
+        let close_at = Instant::now() + self.max_delay;
         while st.jobs.len() < self.max_batch && !st.closed {
             let sessions = self.shared.sessions.load(Ordering::SeqCst);
             if sessions > 0 && st.jobs.len() >= sessions {
@@ -535,6 +538,30 @@ mod tests {
             assert_eq!(rx.blocking_recv().unwrap().result.unwrap().batch_size, 2);
         }
         assert!(t0.elapsed() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn the_delay_window_opens_when_the_model_is_free() {
+        let model = TestModel::new(true);
+        let b = start(&model, cfg(8, 150, 64));
+        let first = b.submit(1, "flow", None).unwrap();
+        model.wait_entered(1); // batch [1] is in the (held) model
+        let waited = b.submit(2, "flow", None).unwrap();
+        std::thread::sleep(Duration::from_millis(300)); // older than the delay by now
+        model.release();
+        first.blocking_recv().unwrap().result.unwrap();
+        // A request arriving just after the model became free still joins request 2's batch.
+        std::thread::sleep(Duration::from_millis(20));
+        let late = b.submit(3, "flow", None).unwrap();
+        assert_eq!(
+            waited.blocking_recv().unwrap().result.unwrap().batch_size,
+            2
+        );
+        assert_eq!(late.blocking_recv().unwrap().result.unwrap().batch_size, 2);
+        assert_eq!(
+            model.batches.lock().unwrap().clone(),
+            vec![vec![1], vec![2, 3]]
+        );
     }
 
     #[test]
