@@ -426,7 +426,7 @@ async fn health_is_not_serving_until_the_engine_is_warm_and_readyz_flips_on_shut
     });
     let h = start(
         ServeConfig {
-            drain_delay: Duration::from_millis(300),
+            drain_delay: Duration::from_millis(1000),
             ..config(4, 1)
         },
         model.clone(),

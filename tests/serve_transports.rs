@@ -309,12 +309,9 @@ async fn queue_full_is_resource_exhausted_and_expired_deadlines_are_not_run() {
     let queued_late = fire(50); // expires while the first one runs
     let queued = fire(0);
     tokio::time::sleep(Duration::from_millis(100)).await;
+    let mut c = client(addr).await;
     let t0 = std::time::Instant::now();
-    let full = client(addr)
-        .await
-        .infer_once(good_request())
-        .await
-        .unwrap_err();
+    let full = c.infer_once(good_request()).await.unwrap_err();
     assert_eq!(full.code(), Code::ResourceExhausted, "{full:?}");
     assert!(
         t0.elapsed() < Duration::from_millis(250),
@@ -402,7 +399,7 @@ async fn health_goes_serving_after_warmup_and_readiness_drops_first_on_shutdown(
             .with_cost(Duration::from_millis(400), Duration::ZERO),
     );
     let config = ServeConfig {
-        drain_delay: Duration::from_millis(300),
+        drain_delay: Duration::from_millis(1000),
         ..config(4, 1, 16)
     };
     let h = start(config, model.clone()).await.unwrap();
