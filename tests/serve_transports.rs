@@ -390,6 +390,43 @@ async fn a_client_that_disconnects_frees_its_slot_and_is_not_run() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lone_caller_does_not_wait_out_the_batch_delay() {
+    // A 2 s delay window: a lone unary or streaming caller must not pay it.
+    let (h, _) = serve(FakeModel::new(), config(8, 2000, 16)).await;
+    let mut c = client(h.grpc_addr).await;
+    let t0 = std::time::Instant::now();
+    c.infer_once(good_request()).await.unwrap();
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    let mut out = c.infer(ReceiverStream::new(rx)).await.unwrap().into_inner();
+    tx.send(good_request()).await.unwrap();
+    assert_eq!(code_of(&out.message().await.unwrap().unwrap()), Code::Ok);
+    // Close the stream first: an open idle stream is someone the batcher may wait for.
+    drop(tx);
+    assert!(out.message().await.unwrap().is_none());
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let img = serde_json::json!({ "height": 16, "width": 16, "data": base64::engine::general_purpose::STANDARD.encode([1u8; 768]) });
+    let body = serde_json::json!({ "images": { "base_0_rgb": img, "left_wrist_0_rgb": img }, "state": vec![0.0f32; 8], "prompt": "go" });
+    assert_eq!(
+        http(
+            h.http_addr,
+            "POST",
+            "/v1/infer",
+            &[],
+            body.to_string().as_bytes()
+        )
+        .await
+        .status,
+        200
+    );
+    assert!(
+        t0.elapsed() < Duration::from_millis(1500),
+        "waited for the delay: {:?}",
+        t0.elapsed()
+    );
+    h.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_goes_serving_after_warmup_and_readiness_drops_first_on_shutdown() {
     use tonic_health::pb::health_check_response::ServingStatus;
     use tonic_health::pb::{health_client::HealthClient, HealthCheckRequest};

@@ -1,8 +1,9 @@
 //! The batcher: one bounded queue for every transport, batches formed by size or delay, model work
 //! on dedicated OS threads.
 //!
-//! A batch closes when it holds `max_batch_size` requests, when every open streaming session has a
-//! request in it (nobody else is expected, so a lone robot pays no batching delay), or
+//! A batch closes when it holds `max_batch_size` requests, when every open streaming session and
+//! unary request in flight has a request in it (nobody else is expected, so a lone robot pays no
+//! batching delay), or
 //! `max_queue_delay` after a model thread started forming it, whichever comes first. The window
 //! opens when the model thread is free, not when the oldest request arrived: robots whose previous
 //! chunk was just delivered then still join the next batch, instead of the fleet splitting into
@@ -190,6 +191,13 @@ impl<M: PolicyModel> Batcher<M> {
         self.shared.cv.notify_all();
     }
 
+    /// Counts a unary request (HTTP `/v1/infer`, gRPC `InferOnce`) as a session while it is in
+    /// flight, so a lone unary caller does not wait out the delay either.
+    pub fn unary_session(&self) -> UnarySession<'_, M> {
+        self.session_opened();
+        UnarySession(self)
+    }
+
     /// Requests waiting now.
     pub fn depth(&self) -> usize {
         self.shared.lock().jobs.len()
@@ -204,6 +212,15 @@ impl<M: PolicyModel> Batcher<M> {
         for w in workers {
             let _ = w.join();
         }
+    }
+}
+
+/// See `Batcher::unary_session`.
+pub struct UnarySession<'a, M: PolicyModel>(&'a Batcher<M>);
+
+impl<M: PolicyModel> Drop for UnarySession<'_, M> {
+    fn drop(&mut self) {
+        self.0.session_closed();
     }
 }
 

@@ -111,6 +111,7 @@ impl<M: PolicyModel> PolicyService for GrpcPolicy<M> {
     ) -> Result<Response<pb::InferResponse>, Status> {
         let received = Instant::now();
         let deadline = transport_deadline(request.metadata(), received);
+        let _session = self.state.batcher.unary_session();
         let answer = pipeline::infer(
             &self.state,
             request.into_inner(),

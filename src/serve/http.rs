@@ -233,6 +233,7 @@ async fn infer<M: PolicyModel>(
             return error_response(&e);
         }
     };
+    let _session = state.batcher.unary_session();
     let answer = pipeline::infer(&state, req, Transport::Http, received, None).await;
     match answer.result {
         Ok(r) => {
