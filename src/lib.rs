@@ -13,3 +13,4 @@ pub mod bench;
 pub mod engine;
 pub mod model;
 pub mod preprocess;
+pub mod serve;

@@ -1,57 +1,196 @@
-use anyhow::Result;
-use clap::{Parser, Subcommand};
+//! `imle-vla`: the server binary.
 
-#[derive(Parser)]
-#[command(
-    name = "imle-vla",
-    version,
-    about = "Policy server for pi0.5 VLAs with cIMLE and flow action heads"
-)]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
+mod cli;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::Parser;
+use tracing_subscriber::EnvFilter;
+
+use cli::{BenchServeArgs, Cli, Command, LogFormat, ServeArgs};
+use imle_vla::engine::{Engine, EngineOptions};
+use imle_vla::serve::loadgen::{self, LoadConfig};
+use imle_vla::serve::{self, BatcherConfig, PolicyModel};
+
+fn init_logs(format: LogFormat) {
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_target(false)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().flatten_event(true).init(),
+    }
 }
 
-#[derive(Subcommand)]
-enum Command {
-    /// Write the built-in demo checkpoint to DIR.
-    InitDemo { dir: std::path::PathBuf },
-    /// Benchmark backbone, flow-10 and cIMLE on one model (a preset name or a checkpoint dir).
-    Bench {
-        #[arg(long, default_value = "small-droid")]
-        config: String,
-        #[arg(long, value_delimiter = ',', default_value = "1,8")]
-        batch: Vec<usize>,
-        #[arg(long, default_value_t = 10)]
-        iters: usize,
-        #[arg(long, default_value_t = 2)]
-        warmup: usize,
-        #[arg(long, default_value_t = 2)]
-        cameras: usize,
-        #[arg(long, default_value_t = 40)]
-        tokens: usize,
-    },
+/// The checkpoint to load: the given directory, or the built-in model, written once per crate
+/// version into the user's cache directory (or the temp directory) and reused after that.
+fn checkpoint_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    if let Some(dir) = given {
+        return Ok(dir);
+    }
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .map(PathBuf::from)
+        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
+        .unwrap_or_else(std::env::temp_dir);
+    let dir = base
+        .join("imle-vla")
+        .join(format!("demo-{}", env!("CARGO_PKG_VERSION")));
+    if !dir.join("config.json").is_file() {
+        // Write beside and rename, so an interrupted write never looks complete.
+        let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
+        imle_vla::engine::demo::write_demo_checkpoint(&tmp)
+            .context("writing the built-in model")?;
+        if std::fs::rename(&tmp, &dir).is_err() {
+            // Another process won the race; use its copy.
+            let _ = std::fs::remove_dir_all(&tmp);
+        }
+        tracing::info!(dir = %dir.display(), "wrote the built-in demo model");
+    }
+    Ok(dir)
 }
 
-fn main() -> Result<()> {
-    match Cli::parse().command {
-        Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
-        Command::Bench {
-            config,
-            batch,
-            iters,
-            warmup,
-            cameras,
-            tokens,
-        } => imle_vla::bench::run(
-            &config,
-            &imle_vla::bench::BenchOptions {
-                batches: batch,
+async fn load_engine(dir: PathBuf, cimle_weights: Option<PathBuf>) -> anyhow::Result<Arc<Engine>> {
+    let t0 = std::time::Instant::now();
+    let engine = tokio::task::spawn_blocking(move || {
+        let opts = EngineOptions {
+            cimle_weights,
+            ..EngineOptions::default()
+        };
+        Engine::load(&dir, opts).with_context(|| format!("loading {}", dir.display()))
+    })
+    .await??;
+    tracing::info!(
+        model = %engine.metadata().model_id,
+        seconds = t0.elapsed().as_secs_f64(),
+        "checkpoint loaded"
+    );
+    Ok(Arc::new(engine))
+}
+
+async fn serve_cmd(args: ServeArgs) -> anyhow::Result<()> {
+    let resolved = args.resolve()?;
+    let dir = checkpoint_dir(resolved.checkpoint)?;
+    let engine = load_engine(dir, resolved.cimle_weights).await?;
+    serve::run(resolved.config, engine).await
+}
+
+struct RemoveOnDrop(PathBuf);
+
+impl Drop for RemoveOnDrop {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
+    if let Some(ms) = args.fake_batch_ms {
+        let cost = Duration::from_secs_f64(ms / 1e3);
+        let model = Arc::new(serve::testing::FakeModel::new().with_cost(cost, Duration::ZERO));
+        return bench_suite(model, &args).await;
+    }
+    let path = PathBuf::from(&args.model);
+    let mut _cleanup = None;
+    let dir = if path.is_dir() {
+        path
+    } else if args.model == "demo" {
+        checkpoint_dir(None)?
+    } else {
+        let tmp = std::env::temp_dir().join(format!(
+            "imle-vla-bench-{}-{}",
+            args.model,
+            std::process::id()
+        ));
+        loadgen::write_preset_checkpoint(&tmp, &args.model)?;
+        _cleanup = Some(RemoveOnDrop(tmp.clone()));
+        tmp
+    };
+    let engine = load_engine(dir, None).await?;
+    bench_suite(engine, &args).await
+}
+
+async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> anyhow::Result<()> {
+    let mut settings = vec![("batching on", args.max_batch_size)];
+    if !args.no_compare {
+        settings.push(("batching off", 1));
+    }
+    println!("model: {}", model.metadata().model_id);
+    for head in &args.heads {
+        let m = model.clone();
+        let h = head.clone();
+        let alone = tokio::task::spawn_blocking(move || loadgen::engine_alone_p50_ms(&*m, &h, 30))
+            .await??;
+        println!(
+            "head={head} engine alone (prepare + batch of 1, two 224x224 views): p50 {alone:.2} ms"
+        );
+        for (label, max_batch_size) in &settings {
+            let batcher = BatcherConfig {
+                max_batch_size: *max_batch_size,
+                max_queue_delay: Duration::from_micros(args.max_queue_delay_us),
+                ..BatcherConfig::default()
+            };
+            let base = LoadConfig {
+                robots: 1,
+                duration: Duration::from_secs_f64(args.seconds),
+                warmup_requests: 2,
+                head: head.clone(),
+                flow_steps: None,
+            };
+            let reports = loadgen::run_suite(model.clone(), batcher, &args.robots, base).await?;
+            let title = format!("head={head} {label} (max_batch_size={max_batch_size})");
+            println!("{}", loadgen::format_table(&title, &reports));
+        }
+    }
+    Ok(())
+}
+
+/// An empty `IMLE_VLA_*` variable means "not set" (container templates often pass empty ones);
+/// clap would otherwise fail to parse it.
+fn drop_empty_env() {
+    let empty: Vec<_> = std::env::vars_os()
+        .filter(|(k, v)| k.to_str().is_some_and(|k| k.starts_with("IMLE_VLA_")) && v.is_empty())
+        .map(|(k, _)| k)
+        .collect();
+    for k in empty {
+        // Single-threaded here: before the runtime or any thread starts.
+        std::env::remove_var(k);
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    drop_empty_env();
+    let cli = Cli::parse();
+    init_logs(cli.log_format);
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_name("imle-io")
+        .build()?;
+    runtime.block_on(async {
+        match cli.command {
+            Command::Serve(args) => serve_cmd(args).await,
+            Command::BenchServe(args) => bench_serve_cmd(args).await,
+            Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
+            Command::Bench {
+                config,
+                batch,
                 iters,
                 warmup,
                 cameras,
                 tokens,
-            },
-        ),
-    }
+            } => imle_vla::bench::run(
+                &config,
+                &imle_vla::bench::BenchOptions {
+                    batches: batch,
+                    iters,
+                    warmup,
+                    cameras,
+                    tokens,
+                },
+            ),
+        }
+    })
 }
