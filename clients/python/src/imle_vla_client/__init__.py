@@ -1,0 +1,28 @@
+"""Python clients for the IMLE-VLA policy server."""
+
+from imle_vla_client.client import (
+    InferResult,
+    InferSession,
+    PolicyClient,
+    RetryPolicy,
+    ServerMetadata,
+    build_request,
+)
+from imle_vla_client.errors import InvalidObservation, PolicyError, StatusCode
+from imle_vla_client.observation import Observation, from_openpi
+from imle_vla_client.openpi_policy import ImleVlaPolicy
+
+__all__ = [
+    "ImleVlaPolicy",
+    "InferResult",
+    "InferSession",
+    "InvalidObservation",
+    "Observation",
+    "PolicyClient",
+    "PolicyError",
+    "RetryPolicy",
+    "ServerMetadata",
+    "StatusCode",
+    "build_request",
+    "from_openpi",
+]

@@ -1,0 +1,110 @@
+"""A drop-in for openpi_client's policies that talks gRPC to the IMLE-VLA server.
+
+`ImleVlaPolicy` implements openpi_client's `BasePolicy` (`infer(obs) -> dict`, `reset()`), so
+openpi scripts and `ActionChunkBroker` use it unchanged. openpi_client is optional: when it is
+installed the class derives from its `BasePolicy` (so `isinstance` checks pass); otherwise from a
+local class with the same two methods.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Mapping
+from dataclasses import asdict
+from typing import Any
+
+from imle_vla_client.client import InferSession, PolicyClient, RetryPolicy
+from imle_vla_client.observation import from_openpi
+
+try:  # pragma: no cover - which branch runs depends on the environment
+    from openpi_client.base_policy import BasePolicy as _BasePolicy
+except ImportError:  # pragma: no cover
+
+    class _BasePolicy(abc.ABC):  # type: ignore[no-redef]
+        """Same contract as openpi_client.base_policy.BasePolicy."""
+
+        @abc.abstractmethod
+        def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+            """Infer actions from observations."""
+
+        def reset(self) -> None:
+            """Reset the policy to its initial state."""
+
+
+HEADS = ("cimle", "flow")
+
+
+class ImleVlaPolicy(_BasePolicy):  # type: ignore[misc]
+    """openpi-style policy over one gRPC `Infer` stream.
+
+    Returns the keys openpi's policy server returns: `actions` ([H, action_dim] float32),
+    `policy_timing: {infer_ms}` (the server's forward-pass time: backbone + head) and
+    `server_timing: {infer_ms, prev_total_ms}` (server total, and the previous call's round trip,
+    from the second call on), plus `head` and `batch_size`.
+    """
+
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 50051,
+        *,
+        head: str = "cimle",
+        flow_steps: int | None = None,
+        robot: str | None = None,
+        client: PolicyClient | None = None,
+        timeout_s: float = 30.0,
+        retry: RetryPolicy = RetryPolicy(),
+        api_key: str | None = None,
+    ) -> None:
+        if head not in HEADS:
+            raise ValueError(f"head must be one of {HEADS}, got {head!r}")
+        self._owns_client = client is None
+        self._client = client or PolicyClient(
+            f"{host}:{port}", timeout_s=timeout_s, retry=retry, api_key=api_key
+        )
+        self.head = head
+        self.flow_steps = flow_steps
+        self.robot = robot
+        self._session: InferSession = self._client.session()
+        self._prev_total_ms: float | None = None
+
+    def get_server_metadata(self) -> dict[str, Any]:
+        """The server's metadata as a dict (as openpi's `WebsocketClientPolicy` offers)."""
+        return asdict(self._client.metadata())
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        observation = from_openpi(obs, self.robot)
+        result = self._session.infer(observation, head=self.head, flow_steps=self.flow_steps)
+        st = result.server_timing
+        server_timing: dict[str, float] = {"infer_ms": st["total_ms"]}
+        if self._prev_total_ms is not None:
+            server_timing["prev_total_ms"] = self._prev_total_ms
+        self._prev_total_ms = result.client_ms
+        return {
+            "actions": result.actions,
+            "policy_timing": {"infer_ms": st["backbone_ms"] + st["head_ms"]},
+            "server_timing": server_timing,
+            "head": result.head,
+            "batch_size": result.batch_size,
+        }
+
+    def reset(self) -> None:
+        # The policy is stateless between chunks; a reset only forgets the timing of the last call.
+        self._prev_total_ms = None
+
+    def close(self) -> None:
+        self._session.close()
+        if self._owns_client:
+            self._client.close()
+
+    def __enter__(self) -> ImleVlaPolicy:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def as_observation_dict(obs: Mapping[str, Any]) -> dict[str, Any]:
+    """Validate a dict the way `infer` will, without sending it (handy in eval scripts)."""
+    o = from_openpi(obs)
+    return {"images": o.images, "state": o.state, "prompt": o.prompt}
