@@ -67,6 +67,8 @@ class ImleVlaPolicy(_BasePolicy):  # type: ignore[misc]
         self.robot = robot
         self._session: InferSession = self._client.session()
         self._prev_total_ms: float | None = None
+        # Forward passes requested so far (what ActionChunkBroker is meant to economise).
+        self.requests_sent = 0
 
     def get_server_metadata(self) -> dict[str, Any]:
         """The server's metadata as a dict (as openpi's `WebsocketClientPolicy` offers)."""
@@ -74,6 +76,7 @@ class ImleVlaPolicy(_BasePolicy):  # type: ignore[misc]
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         observation = from_openpi(obs, self.robot)
+        self.requests_sent += 1
         result = self._session.infer(observation, head=self.head, flow_steps=self.flow_steps)
         st = result.server_timing
         server_timing: dict[str, float] = {"infer_ms": st["total_ms"]}

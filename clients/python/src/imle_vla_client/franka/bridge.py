@@ -185,6 +185,8 @@ class FrankaBridge:
                 self._run_sync(prompt, max_steps, log)
             else:
                 self._run_async(prompt, max_steps, log, stop_worker)
+            # Let the last command (which ends at rest) finish before the stop motion takes over.
+            self._sleep(1.0 / cfg.control_hz)
         except KeyboardInterrupt:
             log.interrupted = True
             log.events.append(f"interrupted at step {len(log.timestamps)}")
