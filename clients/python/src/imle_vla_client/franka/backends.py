@@ -42,6 +42,10 @@ class RobotBackend(Protocol):
         """Bring the arm to rest now."""
         ...
 
+    def finish(self) -> None:
+        """Block until the last command (which ends at rest) has been carried out."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -58,6 +62,7 @@ class KinematicRobot:
         self._gripper = 0.0
         self.stopped = False
         self.commands = 0
+        self.stops = 0
 
     def _advance(self) -> None:
         now = self._clock()
@@ -95,12 +100,20 @@ class KinematicRobot:
     def set_gripper(self, closed: bool) -> None:
         self._gripper = 1.0 if closed else 0.0
 
+    def finish(self) -> None:
+        with self._lock:
+            remaining = self._until - self._clock()
+        if remaining > 0:
+            time.sleep(remaining)
+        self.joint_positions()
+
     def stop(self) -> None:
         with self._lock:
             self._advance()
             self._dq = np.zeros(7)
             self._until = self._t
             self.stopped = True
+            self.stops += 1
 
     def close(self) -> None:
         self.stop()
@@ -131,8 +144,35 @@ class FrankyRobot:
         self.robot.recover_from_errors()
         self.robot.relative_dynamics_factor = dynamics_factor
         self._gripper = franky.Gripper(hostname) if gripper else None
+        self._last_target: Vec | None = None
+        self.planner_failures = 0
         self._gripper_speed = gripper_speed
-        self._gripper_closed: bool | None = None
+        self._gripper_max = float(self._gripper.max_width) if self._gripper else 0.08
+        self._gripper_width = self._gripper_max
+        # Gripper commands block for the whole finger motion and the gripper server takes one at a
+        # time, so they run on their own thread; the control loop only sets the wanted state.
+        self._gripper_wanted: bool | None = None
+        self._gripper_done: bool | None = None
+        self._gripper_wake = threading.Event()
+        self._gripper_quit = False
+        if self._gripper is not None:
+            threading.Thread(target=self._gripper_loop, name="franky-gripper", daemon=True).start()
+
+    def _gripper_loop(self) -> None:
+        assert self._gripper is not None
+        while not self._gripper_quit:
+            self._gripper_wake.wait(timeout=0.5)
+            self._gripper_wake.clear()
+            wanted = self._gripper_wanted
+            if wanted is None or wanted == self._gripper_done:
+                continue
+            width = 0.0 if wanted else self._gripper_max
+            try:
+                self._gripper.move(width, self._gripper_speed)
+            except self._franky.Exception:
+                pass  # a grasp that meets an object, or a fault: the next wish retries
+            self._gripper_done = wanted
+            self._gripper_width = float(self._gripper.width)
 
     def joint_positions(self) -> Vec:
         return np.asarray(self.robot.state.q, dtype=np.float64)
@@ -143,32 +183,64 @@ class FrankyRobot:
     def gripper_position(self) -> float:
         if self._gripper is None:
             return 0.0
-        max_w = float(self._gripper.max_width) or 0.08
-        return float(np.clip(1.0 - float(self._gripper.width) / max_w, 0.0, 1.0))
+        return float(np.clip(1.0 - self._gripper_width / (self._gripper_max or 0.08), 0.0, 1.0))
+
+    def _motion_failed(self) -> bool:
+        """True (and errors cleared) if the running or last motion raised."""
+        f = self._franky
+        try:
+            self.robot.poll_motion()
+            return False
+        except (RuntimeError, f.Exception):
+            self.planner_failures += 1
+            self.robot.recover_from_errors()
+            return True
 
     def command(self, q_target: Vec, dq_target: Vec, dt: float) -> None:
         f = self._franky
+        # Ruckig occasionally fails to synchronise a waypoint that has a non-zero target velocity
+        # (error -111); the motion then ends where it was. Targets are absolute, so the next
+        # command puts the trajectory back on track; the failure is only counted.
+        self._motion_failed()
         waypoint = f.JointWaypoint(
             f.JointState(np.asarray(q_target, dtype=np.float64), np.asarray(dq_target)),
             minimum_time=f.Duration(max(1, int(round(dt * 1000.0)))),
         )
         self.robot.move(f.JointWaypointMotion([waypoint]), asynchronous=True)
+        self._last_target = np.asarray(q_target, dtype=np.float64).copy()
 
     def set_gripper(self, closed: bool) -> None:
-        if self._gripper is None or closed == self._gripper_closed:
+        if self._gripper is None or closed == self._gripper_wanted:
             return
-        width = 0.0 if closed else float(self._gripper.max_width)
-        self._gripper.move_async(width, self._gripper_speed)
-        self._gripper_closed = closed
+        self._gripper_wanted = closed
+        self._gripper_wake.set()
 
     def stop(self) -> None:
         f = self._franky
         try:
             self.robot.move(f.JointStopMotion(), asynchronous=True)
             self.robot.join_motion()
-        except f.Exception:
-            # A motion error already stopped the arm; clear it so the next episode can start.
+        except (RuntimeError, f.Exception):
+            # The planner could not take over the running motion (or a reflex already stopped
+            # the arm): let the running motion, which ends at rest, finish; then clear errors so
+            # the next episode can start.
+            try:
+                self.robot.join_motion()
+            except (RuntimeError, f.Exception):
+                pass
             self.robot.recover_from_errors()
+
+    def finish(self) -> None:
+        f = self._franky
+        try:
+            self.robot.join_motion()
+        except (RuntimeError, f.Exception):
+            self.planner_failures += 1
+            self.robot.recover_from_errors()
+        if self._last_target is not None:
+            # franky can report the last waypoint done with a residual desired velocity, which a
+            # stop motion would then run out; settle onto the final target at rest instead.
+            self.robot.move(f.JointWaypointMotion([f.JointWaypoint(f.JointState(self._last_target))]))
 
     def move_to(self, q: Vec, dynamics_factor: float = 0.2) -> None:
         """Blocking move to a joint configuration (episode reset)."""
@@ -176,6 +248,8 @@ class FrankyRobot:
         self.robot.move(f.JointMotion(np.asarray(q, dtype=np.float64), relative_dynamics_factor=dynamics_factor))
 
     def close(self) -> None:
+        self._gripper_quit = True
+        self._gripper_wake.set()
         self.stop()
 
 

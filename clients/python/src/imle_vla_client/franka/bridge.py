@@ -145,6 +145,7 @@ class FrankaBridge:
         log.timestamps.append(self._clock())
         log.joint_positions.append(self.robot.joint_positions())
         log.commanded_positions.append(self._q_cmd.copy())
+        log.desired_positions.append(self.robot.commanded_positions())
         target, safe_dq, clipped = self.config.limits.clamp(self._q_cmd, dq, dt)
         # At the end of a chunk in sync mode the arm must arrive at rest: the next command comes
         # only after a forward pass.
@@ -180,19 +181,22 @@ class FrankaBridge:
         cfg.limits.check_position(q0)
         self._q_cmd = q0.copy()
         stop_worker = threading.Event()
+        finished = False
         try:
             if cfg.mode == "sync":
                 self._run_sync(prompt, max_steps, log)
             else:
                 self._run_async(prompt, max_steps, log, stop_worker)
-            # Let the last command (which ends at rest) finish before the stop motion takes over.
-            self._sleep(1.0 / cfg.control_hz)
+            # The last command ends at rest: let it finish rather than cut it short with a stop.
+            self.robot.finish()
+            finished = True
         except KeyboardInterrupt:
             log.interrupted = True
             log.events.append(f"interrupted at step {len(log.timestamps)}")
         finally:
             stop_worker.set()
-            self.robot.stop()
+            if not finished:
+                self.robot.stop()
             self._sleep(cfg.settle_s)
             log.final_joint_positions = self.robot.joint_positions()
             if log_path is not None:

@@ -23,6 +23,8 @@ class EpisodeLog:
     timestamps: list[float] = field(default_factory=list)
     joint_positions: list[npt.NDArray[np.float64]] = field(default_factory=list)
     commanded_positions: list[npt.NDArray[np.float64]] = field(default_factory=list)
+    # The robot controller's own desired positions (franky's q_d) at each step.
+    desired_positions: list[npt.NDArray[np.float64]] = field(default_factory=list)
     actions: list[npt.NDArray[np.float64]] = field(default_factory=list)
     safe_velocities: list[npt.NDArray[np.float64]] = field(default_factory=list)
     clipped: list[bool] = field(default_factory=list)
@@ -54,6 +56,7 @@ class EpisodeLog:
             "timestamps": np.asarray(self.timestamps, dtype=np.float64),
             "joint_positions": stack(self.joint_positions, 7),
             "commanded_positions": stack(self.commanded_positions, 7),
+            "desired_positions": stack(self.desired_positions, 7),
             "actions": stack(self.actions, action_dim),
             "safe_velocities": stack(self.safe_velocities, 7),
             "clipped": np.asarray(self.clipped, dtype=bool),

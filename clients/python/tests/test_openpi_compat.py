@@ -1,0 +1,50 @@
+"""openpi compatibility: the drop-in with ActionChunkBroker, and openpi_client's own websocket policy."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+
+from conftest import Server, make_observation
+from imle_vla_client import ImleVlaPolicy
+
+openpi_client = pytest.importorskip("openpi_client", reason="openpi-client is not installed")
+from openpi_client import action_chunk_broker, base_policy, websocket_client_policy  # noqa: E402
+
+
+@pytest.mark.parametrize("head", ["cimle", "flow"])
+def test_drop_in_with_action_chunk_broker(server: Server, metadata: Any, head: str) -> None:
+    policy = ImleVlaPolicy("127.0.0.1", server.grpc_port, head=head, timeout_s=120.0)
+    assert isinstance(policy, base_policy.BasePolicy)
+    h = min(4, metadata.horizon)
+    broker = action_chunk_broker.ActionChunkBroker(policy, action_horizon=h)
+    obs = make_observation(metadata)
+    first = policy.infer(obs)  # a direct call, for the keys and the chunk to compare with
+    assert set(first) >= {"actions", "policy_timing", "server_timing"}
+    assert first["actions"].shape == (metadata.horizon, metadata.action_dim)
+    assert first["policy_timing"]["infer_ms"] > 0 and "prev_total_ms" not in first["server_timing"]
+    before = policy.requests_sent
+    steps = [broker.infer(obs) for _ in range(2 * h)]
+    # One forward pass per h steps, each step one action row.
+    assert policy.requests_sent - before == 2
+    assert all(s["actions"].shape == (metadata.action_dim,) for s in steps)
+    assert "prev_total_ms" in steps[0]["server_timing"]
+    broker.reset()
+    broker.infer(obs)
+    assert policy.requests_sent - before == 3
+    policy.close()
+
+
+def test_unmodified_openpi_websocket_client(server: Server, metadata: Any) -> None:
+    client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.ws_port)
+    assert isinstance(client.get_server_metadata(), dict)
+    obs = make_observation(metadata)
+    out = client.infer(obs)
+    actions = np.asarray(out["actions"])
+    assert actions.ndim == 2 and actions.shape[1] == metadata.action_dim
+    assert np.all(np.isfinite(actions))
+    assert "infer_ms" in out["server_timing"]
+    out2 = client.infer(obs)
+    assert "prev_total_ms" in out2["server_timing"]
