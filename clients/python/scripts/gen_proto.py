@@ -33,9 +33,8 @@ INIT_FILES = ["__init__.py", "imle_vla/__init__.py", "imle_vla/v1/__init__.py"]
 
 
 def generate(out: Path) -> None:
-    from grpc_tools import protoc  # imported here so --help works without grpcio-tools
-
     import grpc_tools
+    from grpc_tools import protoc  # imported here so --help works without grpcio-tools
 
     include = Path(grpc_tools.__file__).parent / "_proto"
     out.mkdir(parents=True, exist_ok=True)
@@ -56,7 +55,9 @@ def generate(out: Path) -> None:
         text = path.read_text()
         path.write_text(text.replace(IMPORT_FROM, IMPORT_TO))
     for rel in INIT_FILES:
-        (out / rel).write_text('"""Generated from proto/ by scripts/gen_proto.py; do not edit."""\n')
+        (out / rel).write_text(
+            '"""Generated from proto/ by scripts/gen_proto.py; do not edit."""\n'
+        )
 
 
 def check() -> int:
@@ -66,10 +67,13 @@ def check() -> int:
         stale = [
             rel
             for rel in GENERATED + INIT_FILES
-            if not (OUT_DIR / rel).exists() or not filecmp.cmp(fresh / rel, OUT_DIR / rel, shallow=False)
+            if not (OUT_DIR / rel).exists()
+            or not filecmp.cmp(fresh / rel, OUT_DIR / rel, shallow=False)
         ]
     if stale:
-        print("stale generated stubs (run clients/python/scripts/gen_proto.py):", *stale, sep="\n  ")
+        print(
+            "stale generated stubs (run clients/python/scripts/gen_proto.py):", *stale, sep="\n  "
+        )
         return 1
     print("generated stubs are current")
     return 0

@@ -59,14 +59,29 @@ def _ready(http_port: int) -> bool:
         return False
 
 
-def start_server(checkpoint: Path, log_path: Path, timeout_s: float = 180.0, wait: bool = True) -> Server:
+def start_server(
+    checkpoint: Path, log_path: Path, timeout_s: float = 180.0, wait: bool = True
+) -> Server:
     binary = server_binary()
     g, h, w = free_port(), free_port(), free_port()
     log = log_path.open("wb")
     proc = subprocess.Popen(
-        [str(binary), "serve", "--checkpoint", str(checkpoint), "--grpc-port", str(g),
-         "--http-port", str(h), "--ws-port", str(w), "--host", "127.0.0.1"],
-        stdout=log, stderr=subprocess.STDOUT,
+        [
+            str(binary),
+            "serve",
+            "--checkpoint",
+            str(checkpoint),
+            "--grpc-port",
+            str(g),
+            "--http-port",
+            str(h),
+            "--ws-port",
+            str(w),
+            "--host",
+            "127.0.0.1",
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
     )
     server = Server(proc, g, h, w, log_path)
     if wait:
@@ -102,7 +117,9 @@ def demo_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if not binary.exists():
         pytest.skip(f"server binary {binary} not built (set IMLE_VLA_BIN or cargo build)")
     out = tmp_path_factory.mktemp("demo") / "checkpoint"
-    r = subprocess.run([str(binary), "init-demo", str(out)], capture_output=True, text=True, timeout=600)
+    r = subprocess.run(
+        [str(binary), "init-demo", str(out)], capture_output=True, text=True, timeout=600
+    )
     assert r.returncode == 0, f"init-demo failed: {r.stdout}\n{r.stderr}"
     return out
 
@@ -127,7 +144,9 @@ def metadata(client: Any) -> Any:
     return client.metadata()
 
 
-def make_observation(meta: Any, seed: int = 0, prompt: str = "pick up the red cube") -> dict[str, Any]:
+def make_observation(
+    meta: Any, seed: int = 0, prompt: str = "pick up the red cube"
+) -> dict[str, Any]:
     """An openpi-keyed observation matching the server's robot preset and image size."""
     rng = np.random.default_rng(seed)
     h, w = meta.image_height or 224, meta.image_width or 224
@@ -178,8 +197,11 @@ def franky_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     if _port_taken(1337) or _port_taken(1338):
         pytest.skip("ports 1337/1338 are taken (another franky-sim or robot server is running)")
     log_path = tmp_path_factory.mktemp("franky") / "franky-sim.log"
-    proc = subprocess.Popen([exe, "-s", "mujoco", "--hostname", "127.0.0.1"],
-                            stdout=log_path.open("wb"), stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [exe, "-s", "mujoco", "--hostname", "127.0.0.1"],
+        stdout=log_path.open("wb"),
+        stderr=subprocess.STDOUT,
+    )
     deadline = time.monotonic() + 60
     # franky-sim prints this once both ports listen.
     while "Connect to the server" not in log_path.read_text(errors="replace"):

@@ -83,7 +83,9 @@ def test_stale_chunk_stops_the_arm(client: Any, metadata: Any) -> None:
     assert robot.stops >= 2
 
 
-def test_ctrl_c_stops_cleanly_and_writes_the_log(client: Any, metadata: Any, tmp_path: Path) -> None:
+def test_ctrl_c_stops_cleanly_and_writes_the_log(
+    client: Any, metadata: Any, tmp_path: Path
+) -> None:
     _require_droid_actions(metadata)
     robot = KinematicRobot(HOME)
     cfg = BridgeConfig(mode="async", horizon=min(4, metadata.horizon), stale_timeout_s=120.0)
@@ -115,7 +117,9 @@ def test_franky_bridge_against_franky_sim(
         for episode in range(2):
             robot.move_to(HOME)
             q0 = robot.joint_positions()
-            bridge = FrankaBridge(SessionPolicy(client, head), robot, _cameras(robot), cfg, head=head)
+            bridge = FrankaBridge(
+                SessionPolicy(client, head), robot, _cameras(robot), cfg, head=head
+            )
             steps = 2 * h
             path = tmp_path / f"{head}_{mode}_{episode}.npz"
             log = bridge.run_episode("pick up the cube", steps, path)

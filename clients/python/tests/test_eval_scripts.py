@@ -16,7 +16,9 @@ from imle_vla_client.evaluation import droid, libero
 
 def test_quat_to_axis_angle() -> None:
     s = math.sin(math.pi / 4)
-    np.testing.assert_allclose(libero.quat_to_axis_angle([0, 0, s, s]), [0, 0, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(
+        libero.quat_to_axis_angle([0, 0, s, s]), [0, 0, math.pi / 2], atol=1e-12
+    )
     np.testing.assert_allclose(libero.quat_to_axis_angle([0, 0, 0, 1]), [0, 0, 0])
     # 180 degrees about x.
     np.testing.assert_allclose(libero.quat_to_axis_angle([1, 0, 0, 0]), [math.pi, 0, 0], atol=1e-12)
@@ -71,8 +73,18 @@ def test_droid_defaults_match_openpi_and_actions_are_postprocessed() -> None:
 
 
 def test_droid_observation_extraction() -> None:
-    args = droid.parse_args(["--left-camera-id", "111", "--right-camera-id", "222",
-                             "--wrist-camera-id", "333", "--external-camera", "left"])
+    args = droid.parse_args(
+        [
+            "--left-camera-id",
+            "111",
+            "--right-camera-id",
+            "222",
+            "--wrist-camera-id",
+            "333",
+            "--external-camera",
+            "left",
+        ]
+    )
     bgra = np.zeros((180, 320, 4), np.uint8)
     bgra[..., 0] = 200  # blue in BGR order
     raw = {
@@ -93,12 +105,28 @@ def test_droid_eval_runs_end_to_end(
 ) -> None:
     if robot == "franky-sim":
         request.getfixturevalue("franky_sim")
-    rows = droid.main([
-        "--robot", robot, "--remote-port", str(server.grpc_port), "--head", "cimle",
-        "--instruction", "pick up the cube", "--episodes", "2", "--success", "100",
-        "--max-timesteps", "16", "--open-loop-horizon", str(min(8, metadata.horizon)),
-        "--results-dir", str(tmp_path),
-    ])
+    rows = droid.main(
+        [
+            "--robot",
+            robot,
+            "--remote-port",
+            str(server.grpc_port),
+            "--head",
+            "cimle",
+            "--instruction",
+            "pick up the cube",
+            "--episodes",
+            "2",
+            "--success",
+            "100",
+            "--max-timesteps",
+            "16",
+            "--open-loop-horizon",
+            str(min(8, metadata.horizon)),
+            "--results-dir",
+            str(tmp_path),
+        ]
+    )
     assert len(rows) == 2
     for row in rows:
         assert row["success"] == 1.0 and row["duration"] == 16

@@ -5,7 +5,13 @@ from typing import Any
 import numpy as np
 import pytest
 
-from imle_vla_client.franka import BridgeConfig, Chunk, FrankaBridge, KinematicRobot, SyntheticCamera
+from imle_vla_client.franka import (
+    BridgeConfig,
+    Chunk,
+    FrankaBridge,
+    KinematicRobot,
+    SyntheticCamera,
+)
 from imle_vla_client.franka.cameras import resize_with_pad
 from imle_vla_client.franka.safety import PANDA_DQ_MAX, PANDA_Q_MAX, SafetyLimits, UnsafeCommand
 
@@ -97,7 +103,10 @@ def _never_called(obs: Any) -> Chunk:
 @pytest.mark.parametrize("blend, expect", [("latest_only", 1.0), ("weighted_average", 0.7)])
 def test_async_blending_of_overlapping_chunks(blend: str, expect: float) -> None:
     robot = KinematicRobot(HOME)
-    cams = {"exterior": SyntheticCamera(robot.joint_positions), "wrist": SyntheticCamera(robot.joint_positions)}
+    cams = {
+        "exterior": SyntheticCamera(robot.joint_positions),
+        "wrist": SyntheticCamera(robot.joint_positions),
+    }
     cfg = BridgeConfig(mode="async", blend=blend, horizon=4)  # type: ignore[arg-type]
     bridge = FrankaBridge(_never_called, robot, cams, cfg)
     planned: dict[int, np.ndarray] = {}
@@ -113,7 +122,10 @@ def test_async_blending_of_overlapping_chunks(blend: str, expect: float) -> None
 
 def test_prepare_action_clips_scales_and_binarises() -> None:
     robot = KinematicRobot(HOME)
-    cams = {"exterior": SyntheticCamera(robot.joint_positions), "wrist": SyntheticCamera(robot.joint_positions)}
+    cams = {
+        "exterior": SyntheticCamera(robot.joint_positions),
+        "wrist": SyntheticCamera(robot.joint_positions),
+    }
     bridge = FrankaBridge(_never_called, robot, cams, BridgeConfig(velocity_scale=0.5))
     dq, closed = bridge.prepare_action([3.0, -3.0, 0.5, 0, 0, 0, 0, 0.7])
     np.testing.assert_allclose(dq, [0.5, -0.5, 0.25, 0, 0, 0, 0])

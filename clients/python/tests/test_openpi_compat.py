@@ -1,4 +1,4 @@
-"""openpi compatibility: the drop-in with ActionChunkBroker, and openpi_client's own websocket policy."""
+"""openpi compatibility: the drop-in with ActionChunkBroker; openpi_client's websocket policy."""
 
 from __future__ import annotations
 

@@ -216,7 +216,7 @@ class PolicyClient:
             self._channel = grpc.insecure_channel(target, options=options)
         else:
             self._channel = grpc.secure_channel(target, credentials, options=options)
-        self._stub = policy_pb2_grpc.PolicyServiceStub(self._channel)
+        self._stub = policy_pb2_grpc.PolicyServiceStub(self._channel)  # type: ignore[no-untyped-call]
         self.target = target
         self.head = head
         self.timeout_s = timeout_s

@@ -25,7 +25,8 @@ def third_backward_difference(q: npt.ArrayLike) -> npt.NDArray[np.float64]:
     x = np.asarray(q, dtype=np.float64)
     if x.shape[0] < 4:
         raise ValueError(f"need at least 4 samples for a third difference, got {x.shape[0]}")
-    return x[3:] - 3.0 * x[2:-1] + 3.0 * x[1:-2] - x[:-3]
+    d: npt.NDArray[np.float64] = x[3:] - 3.0 * x[2:-1] + 3.0 * x[1:-2] - x[:-3]
+    return d
 
 
 def proprioceptive_jerk(

@@ -27,7 +27,7 @@ except ImportError:  # pragma: no cover
         def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
             """Infer actions from observations."""
 
-        def reset(self) -> None:
+        def reset(self) -> None:  # noqa: B027 - optional to override, as in openpi
             """Reset the policy to its initial state."""
 
 
@@ -53,14 +53,14 @@ class ImleVlaPolicy(_BasePolicy):  # type: ignore[misc]
         robot: str | None = None,
         client: PolicyClient | None = None,
         timeout_s: float = 30.0,
-        retry: RetryPolicy = RetryPolicy(),
+        retry: RetryPolicy | None = None,
         api_key: str | None = None,
     ) -> None:
         if head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {head!r}")
         self._owns_client = client is None
         self._client = client or PolicyClient(
-            f"{host}:{port}", timeout_s=timeout_s, retry=retry, api_key=api_key
+            f"{host}:{port}", timeout_s=timeout_s, retry=retry or RetryPolicy(), api_key=api_key
         )
         self.head = head
         self.flow_steps = flow_steps

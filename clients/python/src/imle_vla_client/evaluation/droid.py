@@ -24,6 +24,7 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from imle_vla_client import metrics
 from imle_vla_client.franka.cameras import resize_with_pad
@@ -32,7 +33,9 @@ CONTROL_HZ = 15
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     # Hardware parameters (DROID RobotEnv camera serials), as openpi's script.
     p.add_argument("--left-camera-id", default="<your_camera_id>")
     p.add_argument("--right-camera-id", default="<your_camera_id>")
@@ -49,12 +52,20 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--remote-port", type=int, default=50051)
     p.add_argument("--api-key", default=None)
     # Robot selection (our addition).
-    p.add_argument("--robot", choices=("droid", "franky", "franky-sim", "kinematic"), default="droid")
+    p.add_argument(
+        "--robot", choices=("droid", "franky", "franky-sim", "kinematic"), default="droid"
+    )
     p.add_argument("--robot-ip", default="127.0.0.1")
     p.add_argument("--mode", choices=("sync", "async"), default="sync", help="franka bridge mode")
-    p.add_argument("--blend", choices=("latest_only", "weighted_average"), default="weighted_average")
-    p.add_argument("--velocity-scale", type=float, default=0.5, help="rad/s per unit action (franky)")
-    p.add_argument("--velocity-fraction", type=float, default=0.5, help="fraction of Panda dq limits")
+    p.add_argument(
+        "--blend", choices=("latest_only", "weighted_average"), default="weighted_average"
+    )
+    p.add_argument(
+        "--velocity-scale", type=float, default=0.5, help="rad/s per unit action (franky)"
+    )
+    p.add_argument(
+        "--velocity-fraction", type=float, default=0.5, help="fraction of Panda dq limits"
+    )
     # Non-interactive use (CI, batch runs): fixed instruction, episode count, success value.
     p.add_argument("--instruction", default=None)
     p.add_argument("--episodes", type=int, default=None)
@@ -83,14 +94,17 @@ def prevent_keyboard_interrupt() -> Iterator[None]:
 
 
 def extract_droid_observation(args: argparse.Namespace, obs_dict: dict[str, Any]) -> dict[str, Any]:
-    """Pick the left stereo images by camera serial, drop alpha, BGR -> RGB; joint and gripper state."""
+    """Left stereo images by camera serial (alpha dropped, BGR -> RGB), joint and gripper state."""
     images = obs_dict["image"]
     found: dict[str, Any] = {}
     for key, img in images.items():
         if "left" not in key:
             continue
-        for name, serial in (("left", args.left_camera_id), ("right", args.right_camera_id),
-                             ("wrist", args.wrist_camera_id)):
+        for name, serial in (
+            ("left", args.left_camera_id),
+            ("right", args.right_camera_id),
+            ("wrist", args.wrist_camera_id),
+        ):
             if serial in key:
                 found[name] = np.asarray(img)[..., :3][..., ::-1]
     state = obs_dict["robot_state"]
@@ -103,9 +117,13 @@ def extract_droid_observation(args: argparse.Namespace, obs_dict: dict[str, Any]
     }
 
 
-def request_from(args: argparse.Namespace, curr: dict[str, Any], instruction: str) -> dict[str, Any]:
+def request_from(
+    args: argparse.Namespace, curr: dict[str, Any], instruction: str
+) -> dict[str, Any]:
     return {
-        "observation/exterior_image_1_left": resize_with_pad(curr[f"{args.external_camera}_image"], 224, 224),
+        "observation/exterior_image_1_left": resize_with_pad(
+            curr[f"{args.external_camera}_image"], 224, 224
+        ),
         "observation/wrist_image_left": resize_with_pad(curr["wrist_image"], 224, 224),
         "observation/joint_position": curr["joint_position"],
         "observation/gripper_position": curr["gripper_position"],
@@ -113,20 +131,22 @@ def request_from(args: argparse.Namespace, curr: dict[str, Any], instruction: st
     }
 
 
-def postprocess_action(action: np.ndarray) -> np.ndarray:
+def postprocess_action(action: npt.ArrayLike) -> npt.NDArray[np.float64]:
     """Binarise the gripper at 0.5 and clip every dimension to [-1, 1] (openpi's DROID client)."""
     a = np.asarray(action, dtype=np.float64).copy()
     a[-1] = 1.0 if a[-1] > 0.5 else 0.0
     return np.clip(a, -1.0, 1.0)
 
 
-def rollout_droid(args: argparse.Namespace, env: Any, policy: Any, instruction: str) -> dict[str, Any]:  # pragma: no cover - needs a DROID robot
+def rollout_droid(
+    args: argparse.Namespace, env: Any, policy: Any, instruction: str
+) -> dict[str, Any]:  # pragma: no cover - needs a DROID robot
     forward_s: list[float] = []
-    joints: list[np.ndarray] = []
-    chunk: np.ndarray | None = None
+    joints: list[npt.NDArray[np.float64]] = []
+    chunk: npt.NDArray[np.float64] | None = None
     done_in_chunk = 0
     t_step = 0
-    for t_step in range(args.max_timesteps):
+    for t_step in range(args.max_timesteps):  # noqa: B007 - read after the loop
         start = time.time()
         try:
             curr = extract_droid_observation(args, env.get_observation())
@@ -145,11 +165,15 @@ def rollout_droid(args: argparse.Namespace, env: Any, policy: Any, instruction: 
                 time.sleep(1 / CONTROL_HZ - elapsed)
         except KeyboardInterrupt:
             break
-    summary = metrics.episode_summary(forward_s, args.open_loop_horizon, np.asarray(joints), 1 / CONTROL_HZ)
+    summary = metrics.episode_summary(
+        forward_s, args.open_loop_horizon, np.asarray(joints), 1 / CONTROL_HZ
+    )
     return {"duration": t_step, **summary}
 
 
-def rollout_bridge(args: argparse.Namespace, bridge: Any, instruction: str, log_path: pathlib.Path) -> dict[str, Any]:
+def rollout_bridge(
+    args: argparse.Namespace, bridge: Any, instruction: str, log_path: pathlib.Path
+) -> dict[str, Any]:
     log = bridge.run_episode(instruction, args.max_timesteps, log_path)
     return {"duration": len(log.timestamps), "log": str(log_path), **log.summary()}
 
@@ -164,7 +188,11 @@ def make_bridge(args: argparse.Namespace, client: Any) -> tuple[Any, Any]:
         make_backend,
     )
 
-    robot = make_backend("kinematic") if args.robot == "kinematic" else make_backend(args.robot, hostname=args.robot_ip)
+    robot = (
+        make_backend("kinematic")
+        if args.robot == "kinematic"
+        else make_backend(args.robot, hostname=args.robot_ip)
+    )
     cams = {
         "exterior": SyntheticCamera(robot.joint_positions),
         "wrist": SyntheticCamera(robot.joint_positions, joints=(2, 3), tint=(32, 200, 64)),
@@ -185,7 +213,9 @@ def ask_success(args: argparse.Namespace) -> float:
     if args.success is not None:
         return float(args.success) / 100.0
     while True:
-        answer = input("Did the rollout succeed? (enter y for 100%, n for 0%), or a numeric value 0-100: ")
+        answer = input(
+            "Did the rollout succeed? (enter y for 100%, n for 0%), or a numeric value 0-100: "
+        )
         value = {"y": 100.0, "n": 0.0}.get(answer.strip().lower())
         try:
             value = float(answer) if value is None else value
@@ -203,7 +233,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     args = parse_args(argv)
     if args.robot == "droid":
         assert args.external_camera in ("left", "right"), "choose --external-camera left or right"
-    client = PolicyClient(f"{args.remote_host}:{args.remote_port}", head=args.head, api_key=args.api_key)
+    client = PolicyClient(
+        f"{args.remote_host}:{args.remote_port}", head=args.head, api_key=args.api_key
+    )
     env: Any = None
     bridge: Any = None
     robot: Any = None
@@ -211,7 +243,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
         from droid.robot_env import RobotEnv
 
         env = RobotEnv(action_space="joint_velocity", gripper_action_space="position")
-        policy = ImleVlaPolicy(client=client, head=args.head, flow_steps=args.flow_steps, robot="droid")
+        policy = ImleVlaPolicy(
+            client=client, head=args.head, flow_steps=args.flow_steps, robot="droid"
+        )
     else:
         bridge, robot = make_bridge(args, client)
     results_dir = pathlib.Path(args.results_dir)
@@ -220,15 +254,35 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     episode = 0
     try:
         while True:
-            instruction = args.instruction if args.instruction is not None else input("Enter instruction: ")
+            instruction = (
+                args.instruction if args.instruction is not None else input("Enter instruction: ")
+            )
             stamp = datetime.datetime.now().strftime("%Y_%m_%d_%H-%M-%S")
             if env is not None:  # pragma: no cover
                 row = rollout_droid(args, env, policy, instruction)
             else:
-                row = rollout_bridge(args, bridge, instruction, results_dir / f"episode_{stamp}_{episode}.npz")
-            row.update(success=ask_success(args), instruction=instruction, head=args.head, episode=episode)
+                row = rollout_bridge(
+                    args, bridge, instruction, results_dir / f"episode_{stamp}_{episode}.npz"
+                )
+            row.update(
+                success=ask_success(args), instruction=instruction, head=args.head, episode=episode
+            )
             rows.append(row)
-            print({k: row[k] for k in ("episode", "success", "forward_passes", "vla_wc_s", "action_throughput_hz") if k in row}, "jerk", row.get("jerk"))
+            print(
+                {
+                    k: row[k]
+                    for k in (
+                        "episode",
+                        "success",
+                        "forward_passes",
+                        "vla_wc_s",
+                        "action_throughput_hz",
+                    )
+                    if k in row
+                },
+                "jerk",
+                row.get("jerk"),
+            )
             episode += 1
             if args.episodes is not None:
                 if episode >= args.episodes:

@@ -130,7 +130,9 @@ class SuiteResult:
         }
 
 
-def run_suite(args: argparse.Namespace, suite_name: str, policy: Any) -> SuiteResult:  # pragma: no cover - needs LIBERO
+def run_suite(
+    args: argparse.Namespace, suite_name: str, policy: Any
+) -> SuiteResult:  # pragma: no cover - needs LIBERO
     from libero.libero import benchmark, get_libero_path
     from libero.libero.envs import OffScreenRenderEnv
 
@@ -170,7 +172,9 @@ def run_suite(args: argparse.Namespace, suite_name: str, policy: Any) -> SuiteRe
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=50051, help="the server's gRPC port")
     p.add_argument("--head", choices=("cimle", "flow"), default="cimle")
@@ -193,14 +197,20 @@ def main(argv: Sequence[str] | None = None) -> None:  # pragma: no cover - needs
     args = parse_args(argv)
     np.random.seed(args.seed)
     suites = SUITES if args.task_suite_name == "all" else (args.task_suite_name,)
-    policy = ImleVlaPolicy(args.host, args.port, head=args.head, flow_steps=args.flow_steps, robot="libero")
+    policy = ImleVlaPolicy(
+        args.host, args.port, head=args.head, flow_steps=args.flow_steps, robot="libero"
+    )
     started = time.time()
     summaries = [run_suite(args, s, policy).summary(args.replan_steps) for s in suites]
     for s in summaries:
         logging.info("%s", s)
     out = pathlib.Path(args.results)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"head": args.head, "suites": summaries, "wall_s": time.time() - started}, indent=2))
+    out.write_text(
+        json.dumps(
+            {"head": args.head, "suites": summaries, "wall_s": time.time() - started}, indent=2
+        )
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

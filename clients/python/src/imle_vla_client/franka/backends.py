@@ -240,12 +240,16 @@ class FrankyRobot:
         if self._last_target is not None:
             # franky can report the last waypoint done with a residual desired velocity, which a
             # stop motion would then run out; settle onto the final target at rest instead.
-            self.robot.move(f.JointWaypointMotion([f.JointWaypoint(f.JointState(self._last_target))]))
+            self.robot.move(
+                f.JointWaypointMotion([f.JointWaypoint(f.JointState(self._last_target))])
+            )
 
     def move_to(self, q: Vec, dynamics_factor: float = 0.2) -> None:
         """Blocking move to a joint configuration (episode reset)."""
         f = self._franky
-        self.robot.move(f.JointMotion(np.asarray(q, dtype=np.float64), relative_dynamics_factor=dynamics_factor))
+        self.robot.move(
+            f.JointMotion(np.asarray(q, dtype=np.float64), relative_dynamics_factor=dynamics_factor)
+        )
 
     def close(self) -> None:
         self._gripper_quit = True

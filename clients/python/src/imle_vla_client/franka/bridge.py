@@ -121,7 +121,9 @@ class FrankaBridge:
         """A DROID-keyed observation (the same dict openpi's DROID client sends)."""
         h, w = self.config.image_size
         return {
-            "observation/exterior_image_1_left": resize_with_pad(self.cameras["exterior"].read(), h, w),
+            "observation/exterior_image_1_left": resize_with_pad(
+                self.cameras["exterior"].read(), h, w
+            ),
             "observation/wrist_image_left": resize_with_pad(self.cameras["wrist"].read(), h, w),
             "observation/joint_position": self.robot.joint_positions(),
             "observation/gripper_position": np.array([self.robot.gripper_position()]),
@@ -132,7 +134,9 @@ class FrankaBridge:
         """(joint velocity in rad/s, gripper closed) from one raw action of the chunk."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape[0] < 7:
-            raise ValueError(f"an action needs at least 7 joint velocities, got {a.shape[0]} values")
+            raise ValueError(
+                f"an action needs at least 7 joint velocities, got {a.shape[0]} values"
+            )
         if self.config.clip_actions:
             a = np.clip(a, -1.0, 1.0)
         dq = a[:7] * self.config.velocity_scale
@@ -278,7 +282,9 @@ class FrankaBridge:
                 self.robot.stop()
                 stopped_for_stale = True
                 planned.clear()
-                log.events.append(f"{'stale chunk' if stale else 'starved'} at step {step}: arm stopped")
+                log.events.append(
+                    f"{'stale chunk' if stale else 'starved'} at step {step}: arm stopped"
+                )
             tick += dt
             self._wait_until(tick)
             if self._clock() - tick > dt:

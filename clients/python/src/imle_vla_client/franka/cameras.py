@@ -41,8 +41,11 @@ class SyntheticCamera:
         ys = np.linspace(0, 255, height, dtype=np.float64)[:, None]
         xs = np.linspace(0, 255, width, dtype=np.float64)[None, :]
         self._background = np.stack(
-            [np.broadcast_to(xs, (height, width)), np.broadcast_to(ys, (height, width)),
-             np.full((height, width), 96.0)],
+            [
+                np.broadcast_to(xs, (height, width)),
+                np.broadcast_to(ys, (height, width)),
+                np.full((height, width), 96.0),
+            ],
             axis=-1,
         ).astype(np.uint8)
 
@@ -55,7 +58,7 @@ class SyntheticCamera:
         return cx, cy
 
     def read(self) -> Image:
-        img = self._background.copy()
+        img: Image = self._background.copy()
         cx, cy = self.marker_center(self._q())
         r = max(2, min(self.height, self.width) // 14)
         img[max(0, cy - r) : cy + r, max(0, cx - r) : cx + r] = self._tint
@@ -68,7 +71,9 @@ class SyntheticCamera:
 class OpenCVCamera:
     """A V4L2/USB camera through OpenCV (`pip install opencv-python`)."""
 
-    def __init__(self, index: int | str = 0, *, width: int | None = None, height: int | None = None):
+    def __init__(
+        self, index: int | str = 0, *, width: int | None = None, height: int | None = None
+    ):
         import cv2  # lazily
 
         self._cv2 = cv2
@@ -94,7 +99,9 @@ class OpenCVCamera:
 class RealSenseCamera:
     """An Intel RealSense colour stream (`pip install pyrealsense2`)."""
 
-    def __init__(self, serial: str | None = None, *, width: int = 640, height: int = 480, fps: int = 30):
+    def __init__(
+        self, serial: str | None = None, *, width: int = 640, height: int = 480, fps: int = 30
+    ):
         import pyrealsense2 as rs  # lazily
 
         self._pipeline: Any = rs.pipeline()
@@ -107,7 +114,8 @@ class RealSenseCamera:
     def read(self) -> Image:
         frames = self._pipeline.wait_for_frames()
         color = frames.get_color_frame()
-        return np.asanyarray(color.get_data()).copy()
+        frame: Image = np.asanyarray(color.get_data()).copy()
+        return frame
 
     def close(self) -> None:
         self._pipeline.stop()

@@ -1,4 +1,4 @@
-"""Episode logs: everything the bridge did, as arrays in one `.npz`, and a plot with replan marks."""
+"""Episode logs: what the bridge did, as arrays in one `.npz`, and a plot with replan marks."""
 
 from __future__ import annotations
 
@@ -67,7 +67,9 @@ class EpisodeLog:
             "batch_sizes": np.asarray(self.batch_sizes, dtype=np.int64),
             "events": np.asarray(self.events, dtype=str),
             "final_joint_positions": (
-                self.final_joint_positions if self.final_joint_positions is not None else np.zeros(0)
+                self.final_joint_positions
+                if self.final_joint_positions is not None
+                else np.zeros(0)
             ),
             "control_hz": np.float64(self.control_hz),
             "horizon": np.int64(self.horizon),
@@ -105,7 +107,9 @@ def plot_episode(log: EpisodeLog, out: str | Path) -> Path:
                 ax.axvline(t[s], color="red", alpha=0.3, lw=0.8)
         ax.set_ylabel(f"q{j + 1} [rad]")
     axes[0].legend(loc="upper right", fontsize=8)
-    axes[0].set_title(f"{log.head} {log.mode}: H={log.horizon}, {len(log.chunk_starts)} replans (red)")
+    axes[0].set_title(
+        f"{log.head} {log.mode}: H={log.horizon}, {len(log.chunk_starts)} replans (red)"
+    )
     axes[-1].set_xlabel("time [s]")
     fig.tight_layout()
     out = Path(out)

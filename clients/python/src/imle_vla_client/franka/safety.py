@@ -60,4 +60,6 @@ class SafetyLimits:
     def check_position(self, q: Vec) -> None:
         q = np.asarray(q, dtype=np.float64)
         if np.any(q < self.q_min) or np.any(q > self.q_max):
-            raise UnsafeCommand(f"joint position {np.round(q, 4).tolist()} outside the Panda limits")
+            raise UnsafeCommand(
+                f"joint position {np.round(q, 4).tolist()} outside the Panda limits"
+            )
