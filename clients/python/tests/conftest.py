@@ -1,7 +1,8 @@
 """Fixtures that start the real server binary and franky-sim on loopback.
 
-The server binary is `$IMLE_VLA_BIN` or `target/debug/imle-vla` at the repository root; tests that
-need it skip (with that reason) only when it does not exist. franky-sim is `$FRANKY_SIM_BIN` or
+The server binary is `$IMLE_VLA_BIN`, else `$CARGO_TARGET_DIR/debug/imle-vla`, else
+`target/debug/imle-vla` at the repository root; tests that need it skip (with that reason) only
+when it does not exist. franky-sim is `$FRANKY_SIM_BIN` or
 `franky-sim` on PATH; it listens on the fixed ports 1337/1338.
 """
 
@@ -32,7 +33,11 @@ def free_port() -> int:
 
 
 def server_binary() -> Path:
-    return Path(os.environ.get("IMLE_VLA_BIN", REPO_ROOT / "target" / "debug" / "imle-vla"))
+    if "IMLE_VLA_BIN" in os.environ:
+        return Path(os.environ["IMLE_VLA_BIN"])
+    # A shared CARGO_TARGET_DIR (as in this project's worktrees) comes before <repo>/target.
+    target = Path(os.environ.get("CARGO_TARGET_DIR", REPO_ROOT / "target"))
+    return target / "debug" / "imle-vla"
 
 
 @dataclass
