@@ -68,6 +68,15 @@ pub struct ServeArgs {
     /// Separate safetensors file for the cIMLE head.
     #[arg(long, env = "IMLE_VLA_CIMLE_WEIGHTS")]
     pub cimle_weights: Option<PathBuf>,
+    /// Robot preset overriding the checkpoint's (`droid`, `libero`, `generic`).
+    #[arg(long, env = "IMLE_VLA_ROBOT")]
+    pub robot: Option<String>,
+    /// tokenizer.json to use instead of the checkpoint's (LeRobot/openpi folders ship none).
+    #[arg(long, env = "IMLE_VLA_TOKENIZER")]
+    pub tokenizer: Option<PathBuf>,
+    /// Run on the CPU even in a CUDA build.
+    #[arg(long, env = "IMLE_VLA_CPU")]
+    pub cpu: bool,
     /// Address to listen on [default: 0.0.0.0].
     #[arg(long, env = "IMLE_VLA_HOST")]
     pub host: Option<IpAddr>,
@@ -126,6 +135,9 @@ pub struct ServeArgs {
 pub struct FileConfig {
     pub checkpoint: Option<PathBuf>,
     pub cimle_weights: Option<PathBuf>,
+    pub robot: Option<String>,
+    pub tokenizer: Option<PathBuf>,
+    pub cpu: Option<bool>,
     pub host: Option<IpAddr>,
     pub grpc_port: Option<u16>,
     pub http_port: Option<u16>,
@@ -148,7 +160,7 @@ pub struct FileConfig {
 #[derive(Debug)]
 pub struct ResolvedServe {
     pub checkpoint: Option<PathBuf>,
-    pub cimle_weights: Option<PathBuf>,
+    pub engine: imle_vla::engine::EngineOptions,
     pub config: ServeConfig,
 }
 
@@ -243,7 +255,12 @@ impl ServeArgs {
         };
         Ok(ResolvedServe {
             checkpoint: self.checkpoint.or(file.checkpoint),
-            cimle_weights: self.cimle_weights.or(file.cimle_weights),
+            engine: imle_vla::engine::EngineOptions {
+                cimle_weights: self.cimle_weights.or(file.cimle_weights),
+                robot: self.robot.or(file.robot),
+                tokenizer: self.tokenizer.or(file.tokenizer),
+                force_cpu: self.cpu || file.cpu.unwrap_or(false),
+            },
             config,
         })
     }

@@ -54,13 +54,9 @@ fn checkpoint_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
     Ok(dir)
 }
 
-async fn load_engine(dir: PathBuf, cimle_weights: Option<PathBuf>) -> anyhow::Result<Arc<Engine>> {
+async fn load_engine(dir: PathBuf, opts: EngineOptions) -> anyhow::Result<Arc<Engine>> {
     let t0 = std::time::Instant::now();
     let engine = tokio::task::spawn_blocking(move || {
-        let opts = EngineOptions {
-            cimle_weights,
-            ..EngineOptions::default()
-        };
         Engine::load(&dir, opts).with_context(|| format!("loading {}", dir.display()))
     })
     .await??;
@@ -75,7 +71,7 @@ async fn load_engine(dir: PathBuf, cimle_weights: Option<PathBuf>) -> anyhow::Re
 async fn serve_cmd(args: ServeArgs) -> anyhow::Result<()> {
     let resolved = args.resolve()?;
     let dir = checkpoint_dir(resolved.checkpoint)?;
-    let engine = load_engine(dir, resolved.cimle_weights).await?;
+    let engine = load_engine(dir, resolved.engine).await?;
     serve::run(resolved.config, engine).await
 }
 
@@ -109,7 +105,7 @@ async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
         _cleanup = Some(RemoveOnDrop(tmp.clone()));
         tmp
     };
-    let engine = load_engine(dir, None).await?;
+    let engine = load_engine(dir, EngineOptions::default()).await?;
     bench_suite(engine, &args).await
 }
 
