@@ -33,6 +33,7 @@ pub enum LogFormat {
 }
 
 #[derive(Debug, Subcommand)]
+#[allow(clippy::large_enum_variant)] // parsed once at start-up; boxing buys nothing
 pub enum Command {
     /// Serve a checkpoint over gRPC, HTTP and the openpi websocket.
     Serve(ServeArgs),
