@@ -31,7 +31,10 @@ fn exp_approx(x: f32) -> f32 {
         * r
         + 5.000_000_1e-1;
     let y = p * r * r + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) << 23) as u32);
+    // SAFETY: `n` is integral and within [-127, 128] after the clamp, so the conversion is
+    // exact; the unchecked form keeps the loop vectorisable (a saturating cast does not).
+    let ni: i32 = unsafe { n.to_int_unchecked() };
+    let scale = f32::from_bits(((ni + 127) << 23) as u32);
     // Below the f32 range the reference's exp is exactly 0 (masked logits land here).
     if x < -87.336_54 {
         0.0
