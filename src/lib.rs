@@ -4,7 +4,8 @@
 //! - [`serve`]: transports (gRPC, HTTP, openpi websocket), validation, batching, metrics;
 //! - [`engine`]: observations in, actions out; ties preprocessing to the model;
 //! - [`preprocess`]: images, prompts, tokenizer, normalisation stats, robot presets;
-//! - [`model`]: pure tensor code (SigLIP, Gemma, the two-expert pi0.5, action heads).
+//! - [`model`]: pure tensor code (SigLIP, Gemma, the two-expert pi0.5, action heads);
+//! - [`train`]: cIMLE / flow training, LeRobot datasets, the miniature experiment.
 
 #[cfg(feature = "mkl")]
 extern crate intel_mkl_src;
@@ -13,3 +14,4 @@ pub mod bench;
 pub mod engine;
 pub mod model;
 pub mod preprocess;
+pub mod train;

@@ -31,10 +31,16 @@ enum Command {
         #[arg(long, default_value_t = 40)]
         tokens: usize,
     },
+    /// Train an action head (cIMLE or flow) on a LeRobot v3 dataset.
+    Train(imle_vla::train::cli::TrainArgs),
+    /// The miniature experiment: dataset, training of every head, evaluation.
+    MiniTask(imle_vla::train::cli::MiniTaskArgs),
 }
 
 fn main() -> Result<()> {
     match Cli::parse().command {
+        Command::Train(a) => imle_vla::train::cli::train(a),
+        Command::MiniTask(a) => imle_vla::train::cli::mini_task(a),
         Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
         Command::Bench {
             config,

@@ -28,6 +28,12 @@ use crate::preprocess::prompt::{self, PromptFormat};
 use crate::preprocess::robot::{RobotPreset, MODEL_SLOTS};
 use crate::preprocess::tokenizer::PromptTokenizer;
 
+/// The built-in default model: the trained miniature (`imle-vla mini-task reproduce
+/// --default-model assets/default-model`), shipped in the source tree.
+pub fn default_model_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("assets/default-model")
+}
+
 /// Options of `Engine::load` that are not part of the checkpoint.
 #[derive(Clone, Debug, Default)]
 pub struct EngineOptions {

@@ -63,6 +63,9 @@ pub use super::kernels::rms_normalize;
 pub struct RmsNorm {
     /// `1 + w`, precomputed at load: the same f32 sum the reference forms on every call.
     scale: Tensor,
+    /// The weight itself when it is a training variable: its value changes after load, so
+    /// `1 + w` is then formed on every call instead.
+    var: Option<Tensor>,
     eps: f64,
 }
 
@@ -70,13 +73,18 @@ impl RmsNorm {
     pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
         let w = vb.get(dim, "weight")?;
         let scale = (w.to_dtype(DType::F32)? + 1.0)?.to_dtype(w.dtype())?;
-        Ok(Self { scale, eps })
+        let var = w.is_variable().then(|| w.clone());
+        Ok(Self { scale, var, eps })
     }
 }
 
 impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        rms_normalize(x, self.eps)?.broadcast_mul(&self.scale)
+        let n = rms_normalize(x, self.eps)?;
+        match &self.var {
+            Some(w) => n.broadcast_mul(&(w + 1.0)?),
+            None => n.broadcast_mul(&self.scale),
+        }
     }
 }
 

@@ -7,6 +7,26 @@ use super::attention::{attention, split_heads, Bias};
 use super::config::SiglipConfig;
 use super::layers::Linear;
 
+/// LayerNorm that stays differentiable: candle-nn's fused kernel has no backward pass, so when
+/// the input carries a gradient graph (training with the vision tower unfrozen) the same
+/// formula runs as plain ops instead.
+fn layer_norm(ln: &LayerNorm, x: &Tensor) -> Result<Tensor> {
+    if !x.track_op() {
+        return ln.forward(x);
+    }
+    let d = candle_core::D::Minus1;
+    let mean = x.mean_keepdim(d)?;
+    let xc = x.broadcast_sub(&mean)?;
+    let var = xc.sqr()?.mean_keepdim(d)?;
+    let y = xc
+        .broadcast_div(&(var + ln.eps())?.sqrt()?)?
+        .broadcast_mul(ln.weight())?;
+    match ln.bias() {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
+}
+
 struct SiglipLayer {
     ln1: LayerNorm,
     ln2: LayerNorm,
@@ -39,7 +59,7 @@ impl SiglipLayer {
     }
 
     fn forward(&self, x: &Tensor, heads: usize, head_dim: usize) -> Result<Tensor> {
-        let h = self.ln1.forward(x)?;
+        let h = layer_norm(&self.ln1, x)?;
         let q = split_heads(&self.q.forward(&h)?, heads, head_dim)?;
         let k = split_heads(&self.k.forward(&h)?, heads, head_dim)?;
         let v = split_heads(&self.v.forward(&h)?, heads, head_dim)?;
@@ -47,7 +67,7 @@ impl SiglipLayer {
         let x = (x + self.o.forward(&a)?)?;
         let h = self
             .fc2
-            .forward(&self.fc1.forward(&self.ln2.forward(&x)?)?.gelu()?)?;
+            .forward(&self.fc1.forward(&layer_norm(&self.ln2, &x)?)?.gelu()?)?;
         x + h
     }
 }
@@ -126,6 +146,6 @@ impl SiglipVision {
             x = layer.forward(&x, heads, hd)?;
         }
         // pi0 feeds the projected tokens unscaled (HF PaliGemma would divide by sqrt(width)).
-        self.projector.forward(&self.post_ln.forward(&x)?)
+        self.projector.forward(&layer_norm(&self.post_ln, &x)?)
     }
 }

@@ -90,8 +90,11 @@ impl RobotPreset {
             "droid" => Ok(Self::droid()),
             "libero" => Ok(Self::libero()),
             "generic" => Ok(Self::generic(&MODEL_SLOTS, 0, 0)),
+            // The miniature task's point robot (`imle-vla mini-task`): one camera, (x, y) in,
+            // target (x, y) out.
+            "point2d" => Ok(Self::generic(&["base_0_rgb"], 2, 2)),
             other => Err(PreprocessError::new(format!(
-                "unknown robot preset `{other}`; expected one of: droid, libero, generic"
+                "unknown robot preset `{other}`; expected one of: droid, libero, generic, point2d"
             ))),
         }
     }

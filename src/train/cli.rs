@@ -1,0 +1,229 @@
+//! Arguments of `imle-vla train` and `imle-vla mini-task`.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::{Args, Subcommand};
+
+use super::run::{self, RunOptions, MODEL_FILE};
+use super::trainer::{Objective, TrainConfig};
+use crate::engine::CheckpointConfig;
+use crate::model::CimleOutput;
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Checkpoint directory (config.json, weights, tokenizer, norm stats): the backbone and the
+    /// preprocessing.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// LeRobot v3 dataset directory.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// Output directory: head.safetensors (pi0.5 names), state/ (resume), log.jsonl, and
+    /// model.safetensors with --train-backbone.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value = "cimle")]
+    pub objective: Objective,
+    /// Candidates per sample (1 = plain L2 regression).
+    #[arg(long, default_value_t = 2)]
+    pub m: usize,
+    /// Reject candidates closer than this (Euclidean, normalised chunk) before assignment.
+    #[arg(long)]
+    pub epsilon: Option<f32>,
+    /// Initial head weights (a head file or full checkpoint; default: the checkpoint's weights,
+    /// i.e. its flow head).
+    #[arg(long)]
+    pub init_head: Option<PathBuf>,
+    #[arg(long, default_value_t = 1000)]
+    pub steps: u64,
+    #[arg(long, default_value_t = 32)]
+    pub batch_size: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 100)]
+    pub warmup: u64,
+    #[arg(long, default_value_t = 1e-6)]
+    pub weight_decay: f64,
+    /// Global gradient-norm clip (0: off).
+    #[arg(long, default_value_t = 1.0)]
+    pub clip: f64,
+    /// EMA decay of the published weights (e.g. 0.999).
+    #[arg(long)]
+    pub ema: Option<f64>,
+    /// Train the VLM backbone too (flow objective only; cIMLE freezes it as the paper does).
+    #[arg(long)]
+    pub train_backbone: bool,
+    /// How the cimle generator's output is read.
+    #[arg(long, value_enum, default_value = "residual")]
+    pub output: OutputArg,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Save every N steps (0: only at the end).
+    #[arg(long, default_value_t = 500)]
+    pub save_every: u64,
+    #[arg(long, default_value_t = 10)]
+    pub log_every: u64,
+    /// Continue from OUT/state when it exists.
+    #[arg(long)]
+    pub resume: bool,
+    /// Map dataset camera keys to model slots, `key=slot` (repeatable).
+    #[arg(long = "camera", value_parser = parse_pair)]
+    pub cameras: Vec<(String, String)>,
+    #[arg(long)]
+    pub no_progress: bool,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum OutputArg {
+    Residual,
+    Direct,
+}
+
+fn parse_pair(s: &str) -> Result<(String, String), String> {
+    s.split_once('=')
+        .map(|(a, b)| (a.to_string(), b.to_string()))
+        .ok_or_else(|| format!("expected key=slot, got `{s}`"))
+}
+
+pub fn train(a: TrainArgs) -> Result<()> {
+    if a.train_backbone && a.objective == Objective::Cimle {
+        bail!("--train-backbone applies to --objective flow; the cIMLE head trains on a frozen backbone");
+    }
+    let ck = CheckpointConfig::load(&a.checkpoint)?;
+    let cfg = ck.model.resolve()?;
+    let weights = a.checkpoint.join(&ck.weights);
+    let (_, samples) = run::load_samples(&a.checkpoint, &a.dataset, &a.cameras)?;
+    eprintln!("{} training frames from {}", samples.len(), a.dataset.display());
+    let tc = TrainConfig {
+        objective: a.objective,
+        m: a.m,
+        epsilon: a.epsilon,
+        output: match a.output {
+            OutputArg::Residual => CimleOutput::Residual,
+            OutputArg::Direct => CimleOutput::Direct,
+        },
+        steps: a.steps,
+        batch_size: a.batch_size,
+        lr: a.lr,
+        warmup: a.warmup,
+        final_lr_frac: 0.1,
+        weight_decay: a.weight_decay,
+        clip: a.clip,
+        ema: a.ema,
+        train_backbone: a.train_backbone,
+        seed: a.seed,
+    };
+    let s = run::run(
+        &cfg,
+        tc,
+        &samples,
+        &RunOptions {
+            out: a.out.clone(),
+            backbone_file: weights.clone(),
+            head_init: a.init_head.unwrap_or(weights),
+            save_every: a.save_every,
+            log_every: a.log_every,
+            resume: a.resume,
+            progress: !a.no_progress,
+        },
+    )?;
+    eprintln!(
+        "step {}: loss {:.4} -> {:.4} ({:.1} steps/s); head in {}{}",
+        s.step,
+        s.first_loss,
+        s.last_loss,
+        s.steps_per_s,
+        a.out.join(run::HEAD_FILE).display(),
+        if a.train_backbone {
+            format!(", full model in {}", a.out.join(MODEL_FILE).display())
+        } else {
+            String::new()
+        }
+    );
+    Ok(())
+}
+
+#[derive(Subcommand, Debug)]
+pub enum MiniTaskCommand {
+    /// Write the miniature task's demonstrations as a LeRobot v3 dataset.
+    MakeDataset {
+        dir: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// A fresh miniature checkpoint (random weights, tokenizer, the dataset's norm stats).
+    InitCheckpoint { dir: PathBuf, dataset: PathBuf },
+    /// Train every head, evaluate, write the table and plot (and optionally the default model).
+    Reproduce {
+        #[arg(long, default_value = "docs")]
+        out: PathBuf,
+        #[arg(long, default_value = "target/mini-task")]
+        work: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        episodes: usize,
+        #[arg(long, default_value_t = 1500)]
+        backbone_steps: u64,
+        #[arg(long, default_value_t = 800)]
+        head_steps: u64,
+        #[arg(long, default_value_t = 32)]
+        batch_size: usize,
+        #[arg(long, default_value_t = 8)]
+        observations: usize,
+        #[arg(long, default_value_t = 1000)]
+        samples: usize,
+        #[arg(long, default_value_t = 100)]
+        closed_loop_episodes: usize,
+        /// Also copy the trained model here (e.g. assets/default-model).
+        #[arg(long)]
+        default_model: Option<PathBuf>,
+        #[arg(long)]
+        no_progress: bool,
+    },
+}
+
+#[derive(Args, Debug)]
+pub struct MiniTaskArgs {
+    #[command(subcommand)]
+    pub command: MiniTaskCommand,
+}
+
+pub fn mini_task(a: MiniTaskArgs) -> Result<()> {
+    match a.command {
+        MiniTaskCommand::MakeDataset {
+            dir,
+            episodes,
+            seed,
+        } => super::mini::make_dataset(&dir, episodes, seed),
+        MiniTaskCommand::InitCheckpoint { dir, dataset } => {
+            super::mini::init_checkpoint(&dir, &dataset, 1)
+        }
+        MiniTaskCommand::Reproduce {
+            out,
+            work,
+            episodes,
+            backbone_steps,
+            head_steps,
+            batch_size,
+            observations,
+            samples,
+            closed_loop_episodes,
+            default_model,
+            no_progress,
+        } => super::mini::reproduce::reproduce(&super::mini::reproduce::ReproOptions {
+            docs: out,
+            work,
+            episodes,
+            backbone_steps,
+            head_steps,
+            batch_size,
+            observations,
+            samples,
+            closed_loop_episodes,
+            default_model,
+            progress: !no_progress,
+        }),
+    }
+}

@@ -1,0 +1,570 @@
+//! LeRobot v3 datasets: `meta/info.json`, `meta/tasks.parquet`, frames in
+//! `data/chunk-XXX/file-XXX.parquet` (images as `{bytes, path}` structs of PNG/JPEG bytes, or
+//! as videos decoded through ffmpeg), read into raw frames with action chunks of length H
+//! clamped at episode end; and a writer for image datasets (the miniature task).
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use arrow_array::builder::{
+    BinaryBuilder, Float32Builder, Int64Builder, ListBuilder, StringBuilder,
+};
+use arrow_array::cast::AsArray;
+use arrow_array::types::{Float32Type, Float64Type, Int64Type};
+use arrow_array::{Array, ArrayRef, RecordBatch, StructArray};
+use arrow_schema::{DataType, Field, Fields, Schema};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ArrowWriter;
+use serde_json::{json, Value};
+
+use super::sample::RawFrame;
+use crate::preprocess::image::RgbImage;
+use crate::preprocess::robot::MODEL_SLOTS;
+
+/// One episode's frames, in frame order.
+#[derive(Clone, Debug, Default)]
+pub struct Episode {
+    pub index: i64,
+    pub task: String,
+    /// Per frame: images by dataset key.
+    pub images: Vec<BTreeMap<String, RgbImage>>,
+    pub states: Vec<Vec<f32>>,
+    pub actions: Vec<Vec<f32>>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub info: Value,
+    pub fps: f64,
+    pub episodes: Vec<Episode>,
+}
+
+fn read_batches(path: &Path) -> Result<Vec<RecordBatch>> {
+    let f = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .with_context(|| format!("{} is not a parquet file", path.display()))?
+        .build()?;
+    reader
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .with_context(|| format!("reading {}", path.display()))
+}
+
+fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>> {
+    let mut out = Vec::new();
+    if !dir.is_dir() {
+        return Ok(out);
+    }
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d)? {
+            let p = e?.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "parquet") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+fn column<'a>(b: &'a RecordBatch, name: &str, file: &Path) -> Result<&'a ArrayRef> {
+    b.column_by_name(name)
+        .with_context(|| format!("{}: no column `{name}`", file.display()))
+}
+
+fn ints(a: &ArrayRef) -> Result<Vec<i64>> {
+    match a.data_type() {
+        DataType::Int64 => Ok(a.as_primitive::<Int64Type>().values().to_vec()),
+        DataType::Int32 => Ok(a
+            .as_primitive::<arrow_array::types::Int32Type>()
+            .values()
+            .iter()
+            .map(|&x| x as i64)
+            .collect()),
+        t => bail!("expected an integer column, found {t}"),
+    }
+}
+
+fn floats(a: &dyn Array) -> Result<Vec<f32>> {
+    match a.data_type() {
+        DataType::Float32 => Ok(a.as_primitive::<Float32Type>().values().to_vec()),
+        DataType::Float64 => Ok(a
+            .as_primitive::<Float64Type>()
+            .values()
+            .iter()
+            .map(|&x| x as f32)
+            .collect()),
+        t => bail!("expected float values, found {t}"),
+    }
+}
+
+/// A vector column (list or fixed-size list of floats) as one vector per row.
+fn vectors(a: &ArrayRef) -> Result<Vec<Vec<f32>>> {
+    let mut out = Vec::with_capacity(a.len());
+    match a.data_type() {
+        DataType::List(_) => {
+            let l = a.as_list::<i32>();
+            for i in 0..l.len() {
+                out.push(floats(l.value(i).as_ref())?);
+            }
+        }
+        DataType::LargeList(_) => {
+            let l = a.as_list::<i64>();
+            for i in 0..l.len() {
+                out.push(floats(l.value(i).as_ref())?);
+            }
+        }
+        DataType::FixedSizeList(_, _) => {
+            let l = a.as_fixed_size_list();
+            for i in 0..l.len() {
+                out.push(floats(l.value(i).as_ref())?);
+            }
+        }
+        t => bail!("expected a list of floats, found {t}"),
+    }
+    Ok(out)
+}
+
+/// An image column: `{bytes, path}` structs (or plain binary) of encoded images.
+fn images(a: &ArrayRef, key: &str) -> Result<Vec<RgbImage>> {
+    let bytes: ArrayRef = match a.data_type() {
+        DataType::Struct(_) => a
+            .as_any()
+            .downcast_ref::<StructArray>()
+            .and_then(|s| s.column_by_name("bytes").cloned())
+            .with_context(|| format!("image column {key} has no `bytes` field"))?,
+        _ => a.clone(),
+    };
+    let get = |i: usize| -> Result<Vec<u8>> {
+        match bytes.data_type() {
+            DataType::Binary => Ok(bytes.as_binary::<i32>().value(i).to_vec()),
+            DataType::LargeBinary => Ok(bytes.as_binary::<i64>().value(i).to_vec()),
+            t => bail!("image column {key}: bytes are {t}, expected binary"),
+        }
+    };
+    (0..bytes.len())
+        .map(|i| {
+            let data = get(i)?;
+            Ok(image::load_from_memory(&data)
+                .with_context(|| format!("image {i} of {key} does not decode"))?
+                .to_rgb8())
+        })
+        .collect()
+}
+
+/// Task strings by task index from `meta/tasks.parquet`.
+fn read_tasks(root: &Path) -> Result<BTreeMap<i64, String>> {
+    let path = root.join("meta/tasks.parquet");
+    let mut out = BTreeMap::new();
+    for b in read_batches(&path)? {
+        let idx = ints(column(&b, "task_index", &path)?)?;
+        // pandas writes the task (the frame's index) as `task` or `__index_level_0__`.
+        let col = b
+            .column_by_name("task")
+            .or_else(|| b.column_by_name("__index_level_0__"))
+            .with_context(|| format!("{}: no `task` column", path.display()))?;
+        let s = col.as_string_opt::<i32>().with_context(|| format!("{}: task is not text", path.display()))?;
+        for (i, t) in idx.iter().enumerate() {
+            out.insert(*t, s.value(i).to_string());
+        }
+    }
+    Ok(out)
+}
+
+fn ffmpeg_available() -> bool {
+    std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+/// Every frame of a video file as RGB images (ffmpeg to raw rgb24 on stdout).
+fn decode_video(path: &Path, width: u32, height: u32) -> Result<Vec<RgbImage>> {
+    let out = std::process::Command::new("ffmpeg")
+        .args(["-v", "error", "-i"])
+        .arg(path)
+        .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
+        .output()
+        .with_context(|| format!("running ffmpeg on {}", path.display()))?;
+    if !out.status.success() {
+        bail!(
+            "ffmpeg failed on {}: {}",
+            path.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let n = (width * height * 3) as usize;
+    Ok(out
+        .stdout
+        .chunks_exact(n)
+        .map(|c| RgbImage::from_raw(width, height, c.to_vec()).expect("exact chunk"))
+        .collect())
+}
+
+fn fmt_path(template: &str, key: &str, chunk: i64, file: i64) -> String {
+    template
+        .replace("{video_key}", key)
+        .replace("{chunk_index:03d}", &format!("{chunk:03}"))
+        .replace("{file_index:03d}", &format!("{file:03}"))
+}
+
+/// Video frames per episode and camera, through `meta/episodes` and ffmpeg.
+fn read_videos(
+    root: &Path,
+    info: &Value,
+    keys: &[String],
+    fps: f64,
+) -> Result<BTreeMap<(i64, String), Vec<RgbImage>>> {
+    if !ffmpeg_available() {
+        bail!(
+            "the dataset stores cameras {} as videos; decoding them needs `ffmpeg` on PATH \
+             (install it, e.g. `apt-get install ffmpeg`), or use a dataset with image features",
+            keys.join(", ")
+        );
+    }
+    let template = info["video_path"]
+        .as_str()
+        .unwrap_or("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4");
+    let mut decoded: BTreeMap<PathBuf, Vec<RgbImage>> = BTreeMap::new();
+    let mut out = BTreeMap::new();
+    for path in parquet_files(&root.join("meta/episodes"))? {
+        for b in read_batches(&path)? {
+            let eps = ints(column(&b, "episode_index", &path)?)?;
+            let lens = ints(column(&b, "length", &path)?)?;
+            for key in keys {
+                let shape = &info["features"][key]["shape"];
+                let (h, w) = (
+                    shape[0].as_u64().unwrap_or(0) as u32,
+                    shape[1].as_u64().unwrap_or(0) as u32,
+                );
+                let chunk = ints(column(&b, &format!("videos/{key}/chunk_index"), &path)?)?;
+                let file = ints(column(&b, &format!("videos/{key}/file_index"), &path)?)?;
+                let from = floats(column(&b, &format!("videos/{key}/from_timestamp"), &path)?)?;
+                for i in 0..eps.len() {
+                    let vp = root.join(fmt_path(template, key, chunk[i], file[i]));
+                    if !decoded.contains_key(&vp) {
+                        decoded.insert(vp.clone(), decode_video(&vp, w, h)?);
+                    }
+                    let frames = &decoded[&vp];
+                    let start = (from[i] as f64 * fps).round() as usize;
+                    let end = start + lens[i] as usize;
+                    if end > frames.len() {
+                        bail!("{}: episode {} needs frames {start}..{end}, file has {}", vp.display(), eps[i], frames.len());
+                    }
+                    out.insert((eps[i], key.clone()), frames[start..end].to_vec());
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+impl Dataset {
+    /// Read a LeRobot v3 dataset directory.
+    pub fn open(root: &Path) -> Result<Self> {
+        let info_path = root.join("meta/info.json");
+        let info: Value = serde_json::from_str(
+            &std::fs::read_to_string(&info_path)
+                .with_context(|| format!("cannot read {} (not a LeRobot dataset?)", info_path.display()))?,
+        )
+        .with_context(|| format!("{} is not JSON", info_path.display()))?;
+        let version = info["codebase_version"].as_str().unwrap_or("");
+        if !version.starts_with("v3") {
+            bail!("{}: codebase_version `{version}`; only LeRobot v3 datasets are read", info_path.display());
+        }
+        let fps = info["fps"].as_f64().unwrap_or(10.0);
+        let features = info["features"].as_object().context("info.json: no features")?;
+        let mut image_keys = Vec::new();
+        let mut video_keys = Vec::new();
+        for (k, f) in features {
+            match f["dtype"].as_str() {
+                Some("image") => image_keys.push(k.clone()),
+                Some("video") => video_keys.push(k.clone()),
+                _ => {}
+            }
+        }
+        let tasks = read_tasks(root)?;
+        let videos = if video_keys.is_empty() {
+            BTreeMap::new()
+        } else {
+            read_videos(root, &info, &video_keys, fps)?
+        };
+        let mut by_ep: BTreeMap<i64, Vec<(i64, Option<BTreeMap<String, RgbImage>>, Vec<f32>, Vec<f32>, i64)>> =
+            BTreeMap::new();
+        let files = parquet_files(&root.join("data"))?;
+        if files.is_empty() {
+            bail!("{}: no parquet files under data/", root.display());
+        }
+        for path in files {
+            for b in read_batches(&path)? {
+                let ep = ints(column(&b, "episode_index", &path)?)?;
+                let fi = ints(column(&b, "frame_index", &path)?)?;
+                let ti = ints(column(&b, "task_index", &path)?)?;
+                let st = vectors(column(&b, "observation.state", &path)?)?;
+                let ac = vectors(column(&b, "action", &path)?)?;
+                let mut imgs: Vec<BTreeMap<String, RgbImage>> = vec![BTreeMap::new(); b.num_rows()];
+                for k in &image_keys {
+                    for (i, im) in images(column(&b, k, &path)?, k)?.into_iter().enumerate() {
+                        imgs[i].insert(k.clone(), im);
+                    }
+                }
+                for (i, im) in imgs.into_iter().enumerate() {
+                    by_ep.entry(ep[i]).or_default().push((fi[i], Some(im), st[i].clone(), ac[i].clone(), ti[i]));
+                }
+            }
+        }
+        let mut episodes = Vec::new();
+        for (idx, mut frames) in by_ep {
+            frames.sort_by_key(|f| f.0);
+            let task_index = frames[0].4;
+            let task = tasks
+                .get(&task_index)
+                .with_context(|| format!("episode {idx}: task index {task_index} not in tasks.parquet"))?
+                .clone();
+            let mut e = Episode {
+                index: idx,
+                task,
+                ..Default::default()
+            };
+            for (n, (_, im, s, a, _)) in frames.into_iter().enumerate() {
+                let mut im = im.unwrap_or_default();
+                for k in &video_keys {
+                    let v = &videos
+                        .get(&(idx, k.clone()))
+                        .with_context(|| format!("episode {idx} has no video for {k}"))?;
+                    im.insert(k.clone(), v.get(n).with_context(|| format!("episode {idx}: video {k} too short"))?.clone());
+                }
+                e.images.push(im);
+                e.states.push(s);
+                e.actions.push(a);
+            }
+            episodes.push(e);
+        }
+        Ok(Self {
+            info,
+            fps,
+            episodes,
+        })
+    }
+
+    /// Camera keys in the dataset (image and video features), sorted.
+    pub fn camera_keys(&self) -> Vec<String> {
+        let mut k: Vec<String> = self.info["features"]
+            .as_object()
+            .map(|f| {
+                f.iter()
+                    .filter(|(_, v)| matches!(v["dtype"].as_str(), Some("image" | "video")))
+                    .map(|(k, _)| k.clone())
+                    .collect()
+            })
+            .unwrap_or_default();
+        k.sort();
+        k
+    }
+
+    /// Which model slot each camera fills: `map` entries `key=slot` first; otherwise a key
+    /// whose last part is a slot name goes there, and the rest fill the free slots in order.
+    pub fn slot_map(&self, map: &[(String, String)]) -> Result<BTreeMap<String, String>> {
+        let mut out = BTreeMap::new();
+        for (k, s) in map {
+            if !MODEL_SLOTS.contains(&s.as_str()) {
+                bail!("camera map: `{s}` is not a model slot ({})", MODEL_SLOTS.join(", "));
+            }
+            out.insert(k.clone(), s.clone());
+        }
+        let keys = self.camera_keys();
+        for k in &keys {
+            let last = k.rsplit('.').next().unwrap_or(k);
+            if !out.contains_key(k) && MODEL_SLOTS.contains(&last) {
+                out.insert(k.clone(), last.to_string());
+            }
+        }
+        for k in &keys {
+            if out.contains_key(k) {
+                continue;
+            }
+            let free = MODEL_SLOTS
+                .iter()
+                .find(|s| !out.values().any(|v| v == *s))
+                .with_context(|| format!("no free model slot for camera {k}"))?;
+            out.insert(k.clone(), free.to_string());
+        }
+        Ok(out)
+    }
+
+    /// Every frame as a training example: the chunk is the next `horizon` actions, the last
+    /// one repeated past the episode's end.
+    pub fn frames(&self, horizon: usize, slots: &BTreeMap<String, String>) -> Vec<RawFrame> {
+        let mut out = Vec::new();
+        for e in &self.episodes {
+            let n = e.actions.len();
+            for t in 0..n {
+                let actions = (0..horizon).map(|k| e.actions[(t + k).min(n - 1)].clone()).collect();
+                let images = e.images[t]
+                    .iter()
+                    .filter_map(|(k, im)| slots.get(k).map(|s| (s.clone(), im.clone())))
+                    .collect();
+                out.push(RawFrame {
+                    images,
+                    state: e.states[t].clone(),
+                    prompt: e.task.clone(),
+                    actions,
+                });
+            }
+        }
+        out
+    }
+}
+
+/// Write `episodes` (images under their dataset keys, PNG-encoded) as a LeRobot v3 dataset.
+pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &str) -> Result<()> {
+    let first = episodes.first().context("no episodes to write")?;
+    let cams: Vec<String> = first.images.first().map(|m| m.keys().cloned().collect()).unwrap_or_default();
+    let (sd, ad) = (first.states[0].len(), first.actions[0].len());
+    let mut tasks: Vec<String> = Vec::new();
+    for e in episodes {
+        if !tasks.contains(&e.task) {
+            tasks.push(e.task.clone());
+        }
+    }
+    std::fs::create_dir_all(root.join("data/chunk-000"))?;
+    std::fs::create_dir_all(root.join("meta/episodes/chunk-000"))?;
+
+    let img_type = DataType::Struct(Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ]));
+    let list = |n: &str| Field::new(n, DataType::List(Arc::new(Field::new("item", DataType::Float32, true))), false);
+    let mut fields = Vec::new();
+    for c in &cams {
+        fields.push(Field::new(c, img_type.clone(), false));
+    }
+    fields.push(list("observation.state"));
+    fields.push(list("action"));
+    fields.push(Field::new("timestamp", DataType::Float32, false));
+    for n in ["frame_index", "episode_index", "index", "task_index"] {
+        fields.push(Field::new(n, DataType::Int64, false));
+    }
+    let schema = Arc::new(Schema::new(fields));
+
+    let mut img_cols: Vec<(BinaryBuilder, StringBuilder)> = cams.iter().map(|_| (BinaryBuilder::new(), StringBuilder::new())).collect();
+    let mut state = ListBuilder::new(Float32Builder::new());
+    let mut action = ListBuilder::new(Float32Builder::new());
+    let mut ts = Float32Builder::new();
+    let (mut fi, mut ei, mut gi, mut ti) = (Int64Builder::new(), Int64Builder::new(), Int64Builder::new(), Int64Builder::new());
+    let mut ep_rows = Vec::new();
+    let mut global = 0i64;
+    for e in episodes {
+        let task_index = tasks.iter().position(|t| *t == e.task).expect("collected") as i64;
+        let start = global;
+        for t in 0..e.actions.len() {
+            for (c, (b, p)) in cams.iter().zip(img_cols.iter_mut()) {
+                let im = e.images[t].get(c).with_context(|| format!("episode {} frame {t} lacks camera {c}", e.index))?;
+                let mut png = Vec::new();
+                im.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
+                b.append_value(&png);
+                p.append_null();
+            }
+            state.values().append_slice(&e.states[t]);
+            state.append(true);
+            action.values().append_slice(&e.actions[t]);
+            action.append(true);
+            ts.append_value((t as f64 / fps) as f32);
+            fi.append_value(t as i64);
+            ei.append_value(e.index);
+            gi.append_value(global);
+            ti.append_value(task_index);
+            global += 1;
+        }
+        ep_rows.push((e.index, e.actions.len() as i64, start, global, task_index));
+    }
+    let mut cols: Vec<ArrayRef> = Vec::new();
+    for (mut b, mut p) in img_cols {
+        let s = StructArray::new(
+            match &img_type {
+                DataType::Struct(f) => f.clone(),
+                _ => unreachable!(),
+            },
+            vec![Arc::new(b.finish()) as ArrayRef, Arc::new(p.finish()) as ArrayRef],
+            None,
+        );
+        cols.push(Arc::new(s));
+    }
+    cols.push(Arc::new(state.finish()));
+    cols.push(Arc::new(action.finish()));
+    cols.push(Arc::new(ts.finish()));
+    for mut b in [fi, ei, gi, ti] {
+        cols.push(Arc::new(b.finish()));
+    }
+    write_parquet(&root.join("data/chunk-000/file-000.parquet"), RecordBatch::try_new(schema, cols)?)?;
+
+    let mut tb = StringBuilder::new();
+    let mut tib = Int64Builder::new();
+    for (i, t) in tasks.iter().enumerate() {
+        tb.append_value(t);
+        tib.append_value(i as i64);
+    }
+    let tschema = Arc::new(Schema::new(vec![
+        Field::new("task_index", DataType::Int64, false),
+        Field::new("task", DataType::Utf8, false),
+    ]));
+    write_parquet(
+        &root.join("meta/tasks.parquet"),
+        RecordBatch::try_new(tschema, vec![Arc::new(tib.finish()), Arc::new(tb.finish())])?,
+    )?;
+
+    let names = ["episode_index", "length", "dataset_from_index", "dataset_to_index", "data/chunk_index", "data/file_index"];
+    let eschema = Arc::new(Schema::new(names.iter().map(|n| Field::new(*n, DataType::Int64, false)).collect::<Vec<_>>()));
+    let mut ecols: Vec<Int64Builder> = names.iter().map(|_| Int64Builder::new()).collect();
+    for (idx, len, from, to, _) in &ep_rows {
+        for (b, v) in ecols.iter_mut().zip([*idx, *len, *from, *to, 0, 0]) {
+            b.append_value(v);
+        }
+    }
+    write_parquet(
+        &root.join("meta/episodes/chunk-000/file-000.parquet"),
+        RecordBatch::try_new(eschema, ecols.into_iter().map(|mut b| Arc::new(b.finish()) as ArrayRef).collect())?,
+    )?;
+
+    let mut features = serde_json::Map::new();
+    for c in &cams {
+        let im = &first.images[0][c];
+        features.insert(c.clone(), json!({"dtype": "image", "shape": [im.height(), im.width(), 3], "names": ["height", "width", "channels"]}));
+    }
+    features.insert("observation.state".into(), json!({"dtype": "float32", "shape": [sd], "names": null}));
+    features.insert("action".into(), json!({"dtype": "float32", "shape": [ad], "names": null}));
+    features.insert("timestamp".into(), json!({"dtype": "float32", "shape": [1], "names": null}));
+    for n in ["frame_index", "episode_index", "index", "task_index"] {
+        features.insert(n.into(), json!({"dtype": "int64", "shape": [1], "names": null}));
+    }
+    let info = json!({
+        "codebase_version": "v3.0",
+        "robot_type": robot_type,
+        "total_episodes": episodes.len(),
+        "total_frames": global,
+        "total_tasks": tasks.len(),
+        "chunks_size": 1000,
+        "data_files_size_in_mb": 100,
+        "video_files_size_in_mb": 500,
+        "fps": fps,
+        "splits": {"train": format!("0:{}", episodes.len())},
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": null,
+        "features": features,
+    });
+    std::fs::write(root.join("meta/info.json"), serde_json::to_string_pretty(&info)? + "\n")?;
+    Ok(())
+}
+
+fn write_parquet(path: &Path, batch: RecordBatch) -> Result<()> {
+    let f = File::create(path).with_context(|| format!("cannot create {}", path.display()))?;
+    let mut w = ArrowWriter::try_new(f, batch.schema(), None)?;
+    w.write(&batch)?;
+    w.close()?;
+    Ok(())
+}

@@ -1,0 +1,229 @@
+//! Evaluation of one head on the miniature: many samples per start observation (valid
+//! fraction, modes covered, balance), closed-loop success in the simulator through the engine,
+//! and the head's inference frequency through the engine.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::Result;
+use candle_core::{DType, Device, Tensor};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::Serialize;
+
+use super::task::{self, Sim};
+use crate::engine::{Engine, EngineOptions, ImageData, InferParams, NoiseSource, Observation};
+use crate::model::{ActionHead, Pi05Backbone, PrefixInputs};
+use crate::train::sample::SampleEncoder;
+
+/// Waypoints of one sampled chunk, in world units.
+pub type Chunk = Vec<[f32; 2]>;
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SampleMetrics {
+    pub samples: usize,
+    pub valid_fraction: f64,
+    /// Share of all samples nearest to (and valid for) the left / right mode.
+    pub left: f64,
+    pub right: f64,
+    pub modes_covered: usize,
+    /// Total variation between the valid samples' mode histogram and (0.5, 0.5); 1 if none.
+    pub balance_tv: f64,
+}
+
+/// Draw `n` chunks for the observation at `start` from `head` (one prefix, n rows over it).
+pub fn sample_chunks(
+    backbone: &Pi05Backbone,
+    head: &dyn ActionHead,
+    enc: &SampleEncoder,
+    start: [f32; 2],
+    n: usize,
+    seed: u64,
+) -> Result<Vec<Chunk>> {
+    let cfg = &enc.cfg;
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    let images = BTreeMap::from([("base_0_rgb".to_string(), task::render(start))]);
+    let (pix, tokens) = enc.encode_observation(&images, &start, task::TASK)?;
+    let present: Vec<f32> = pix.into_iter().flatten().flatten().collect();
+    let s = cfg.vision.image_size;
+    let img = Tensor::from_vec(present, (1, 3, s, s), &Device::Cpu)?;
+    let prefix = backbone.prefix(
+        &PrefixInputs {
+            images: Some(&img),
+            images_per_obs: &[1],
+            tokens: &[tokens],
+        },
+        false,
+    )?;
+    let ctx = head.expert().suffix_context(&prefix.cache, n)?;
+    let mut rng = StdRng::seed_from_u64(seed);
+    let z: Vec<f32> = (0..n * h * d).map(|_| StandardNormal.sample(&mut rng)).collect();
+    let z = Tensor::from_vec(z, (n, h, d), &Device::Cpu)?;
+    let a = head.sample(&ctx, &z, None)?.to_dtype(DType::F32)?;
+    let mut flat = a.flatten_all()?.to_vec1::<f32>()?;
+    let mut out = Vec::with_capacity(n);
+    for row in flat.chunks_exact_mut(h * d) {
+        enc.decode_actions(row)?;
+        out.push(row.chunks_exact(d).map(|w| [w[0], w[1]]).collect());
+    }
+    Ok(out)
+}
+
+/// Mode statistics of chunks sampled at `start`, validity radius `r` (max per-waypoint).
+pub fn mode_metrics(chunks: &[(Chunk, [f32; 2])], r: f32) -> SampleMetrics {
+    let (mut left, mut right) = (0usize, 0usize);
+    for (c, start) in chunks {
+        let refs = task::reference_chunks(*start, c.len());
+        let dl = task::max_deviation(c, &refs[0]);
+        let dr = task::max_deviation(c, &refs[1]);
+        if dl.min(dr) < r {
+            if dl <= dr {
+                left += 1;
+            } else {
+                right += 1;
+            }
+        }
+    }
+    let n = chunks.len().max(1) as f64;
+    let valid = left + right;
+    let tv = if valid == 0 {
+        1.0
+    } else {
+        (left as f64 / valid as f64 - 0.5).abs()
+    };
+    SampleMetrics {
+        samples: chunks.len(),
+        valid_fraction: valid as f64 / n,
+        left: left as f64 / n,
+        right: right as f64 / n,
+        modes_covered: [left, right].iter().filter(|&&k| k as f64 >= 0.01 * n).count(),
+        balance_tv: tv,
+    }
+}
+
+fn observation(pos: [f32; 2]) -> Observation {
+    let im = task::render(pos);
+    Observation {
+        images: BTreeMap::from([(
+            "base_0_rgb".to_string(),
+            ImageData::Raw {
+                height: im.height(),
+                width: im.width(),
+                data: im.into_raw(),
+            },
+        )]),
+        state: pos.to_vec(),
+        prompt: task::TASK.into(),
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct ClosedLoop {
+    pub episodes: usize,
+    pub success: f64,
+    pub collision: f64,
+    /// Final positions' side of the obstacle among successes: share passing right.
+    pub right_share: f64,
+    /// Executed paths (for the plot).
+    #[serde(skip)]
+    pub paths: Vec<Vec<[f32; 2]>>,
+}
+
+/// Episodes through the engine: query a chunk, execute `execute` of its actions, repeat.
+pub fn closed_loop(
+    engine: &Engine,
+    head: &str,
+    episodes: usize,
+    execute: usize,
+    max_steps: usize,
+    seed: u64,
+) -> Result<ClosedLoop> {
+    let mut rng = StdRng::seed_from_u64(seed);
+    let mut sims: Vec<Sim> = (0..episodes).map(|_| Sim::new(task::random_start(&mut rng))).collect();
+    let mut steps = 0;
+    let mut query = 0u64;
+    while steps < max_steps {
+        let active: Vec<usize> = (0..episodes).filter(|&i| !sims[i].at_goal()).collect();
+        if active.is_empty() {
+            break;
+        }
+        let reqs = active
+            .iter()
+            .map(|&i| {
+                let params = InferParams {
+                    head: Some(head.to_string()),
+                    flow_steps: None,
+                    noise: NoiseSource::Seed(seed.wrapping_mul(1_000_003) + query * 10_007 + i as u64),
+                };
+                engine
+                    .prepare(&observation(sims[i].pos), &params)
+                    .map_err(|e| anyhow::anyhow!("{e}"))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        query += 1;
+        let results = engine.infer_batch(reqs);
+        for (&i, r) in active.iter().zip(results) {
+            let r = r.map_err(|e| anyhow::anyhow!("{e}"))?;
+            for k in 0..execute.min(r.horizon) {
+                if sims[i].at_goal() {
+                    break;
+                }
+                sims[i].step([r.actions[k * r.action_dim], r.actions[k * r.action_dim + 1]]);
+            }
+        }
+        steps += execute;
+    }
+    let n = episodes.max(1) as f64;
+    let succ: Vec<&Sim> = sims.iter().filter(|s| s.success()).collect();
+    let right = succ
+        .iter()
+        .filter(|s| s.path.iter().any(|p| p[0] > task::OBSTACLE[0] + task::OBSTACLE_R))
+        .count();
+    Ok(ClosedLoop {
+        episodes,
+        success: succ.len() as f64 / n,
+        collision: sims.iter().filter(|s| s.collided).count() as f64 / n,
+        right_share: if succ.is_empty() { 0.0 } else { right as f64 / succ.len() as f64 },
+        paths: sims.into_iter().map(|s| s.path).collect(),
+    })
+}
+
+/// Requests per second of one head through the engine at batch 1 (mean over `iters` calls,
+/// after a warm-up), preprocessing included.
+pub fn frequency(engine: &Engine, head: &str, iters: usize) -> Result<f64> {
+    let obs = observation([0.5, 0.1]);
+    let run = |k: u64| -> Result<()> {
+        let p = InferParams {
+            head: Some(head.to_string()),
+            flow_steps: None,
+            noise: NoiseSource::Seed(k),
+        };
+        let req = engine.prepare(&obs, &p).map_err(|e| anyhow::anyhow!("{e}"))?;
+        for r in engine.infer_batch(vec![req]) {
+            r.map_err(|e| anyhow::anyhow!("{e}"))?;
+        }
+        Ok(())
+    };
+    for k in 0..5 {
+        run(k)?;
+    }
+    let t0 = Instant::now();
+    for k in 0..iters as u64 {
+        run(k)?;
+    }
+    Ok(iters as f64 / t0.elapsed().as_secs_f64())
+}
+
+/// An engine over checkpoint `dir` with `cimle` as its cimle head file.
+pub fn engine_with(dir: &Path, cimle: Option<&Path>) -> Result<Engine> {
+    Engine::load(
+        dir,
+        EngineOptions {
+            cimle_weights: cimle.map(Path::to_path_buf),
+            force_cpu: true,
+            ..Default::default()
+        },
+    )
+}

@@ -1,0 +1,257 @@
+//! `imle-vla mini-task reproduce`: dataset, "pretrained pi0.5" (flow matching with the backbone
+//! trained), four heads on the frozen backbone (flow, L2 = cIMLE m=1, cIMLE m=2, m=5), their
+//! evaluation, `docs/mini-task.md` + `.png` + `.json`, and optionally the default model.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device};
+use serde::Serialize;
+
+use super::eval::{self, ClosedLoop, SampleMetrics};
+use super::{init_checkpoint, make_dataset, mini_config, plot, task, write_config};
+use crate::model::weights::{Checkpoint, Part};
+use crate::model::{ActionHead, CimleHead, CimleOutput, FlowHead};
+use crate::train::run::{self, RunOptions, HEAD_FILE, MODEL_FILE};
+use crate::train::trainer::{Objective, TrainConfig};
+
+#[derive(Clone, Debug)]
+pub struct ReproOptions {
+    pub docs: PathBuf,
+    pub work: PathBuf,
+    pub episodes: usize,
+    pub backbone_steps: u64,
+    pub head_steps: u64,
+    pub batch_size: usize,
+    /// Start observations and samples per observation for the mode metrics.
+    pub observations: usize,
+    pub samples: usize,
+    pub closed_loop_episodes: usize,
+    /// Copy the trained model (backbone, flow head, cimle m=2 head) here.
+    pub default_model: Option<PathBuf>,
+    pub progress: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+struct HeadResult {
+    name: String,
+    file: String,
+    train_s: f64,
+    final_loss: f32,
+    metrics: SampleMetrics,
+    closed_loop: ClosedLoop,
+    hz: f64,
+}
+
+/// Validity radius: 3 sigma of the demonstrations' spread (their amplitude's std).
+pub const VALID_RADIUS: f32 = 3.0 * task::AMPLITUDE_STD;
+
+fn copy(from: &Path, to: &Path) -> Result<()> {
+    std::fs::copy(from, to)
+        .with_context(|| format!("copy {} -> {}", from.display(), to.display()))?;
+    Ok(())
+}
+
+pub fn reproduce(o: &ReproOptions) -> Result<()> {
+    let t_all = Instant::now();
+    let cfg = mini_config();
+    let ds = o.work.join("dataset");
+    let base = o.work.join("base");
+    let model = o.work.join("model");
+    std::fs::create_dir_all(&model)?;
+    std::fs::create_dir_all(&o.docs)?;
+    eprintln!("[1/5] dataset: {} demonstrations -> {}", o.episodes, ds.display());
+    if ds.exists() {
+        std::fs::remove_dir_all(&ds)?;
+    }
+    make_dataset(&ds, o.episodes, 0)?;
+    init_checkpoint(&base, &ds, 1)?;
+    let (_, samples) = run::load_samples(&base, &ds, &[])?;
+    eprintln!("      {} training frames", samples.len());
+
+    eprintln!("[2/5] backbone: flow matching with the backbone trained ({} steps)", o.backbone_steps);
+    let pre = o.work.join("pretrain");
+    let t0 = Instant::now();
+    let tc = TrainConfig {
+        objective: Objective::Flow,
+        train_backbone: true,
+        steps: o.backbone_steps,
+        batch_size: o.batch_size,
+        lr: 1e-3,
+        warmup: 100,
+        final_lr_frac: 0.05,
+        seed: 11,
+        ..Default::default()
+    };
+    let s = run::run(
+        &cfg,
+        tc,
+        &samples,
+        &RunOptions {
+            out: pre.clone(),
+            backbone_file: base.join(MODEL_FILE),
+            head_init: base.join(MODEL_FILE),
+            save_every: 0,
+            log_every: 10,
+            resume: false,
+            progress: o.progress,
+        },
+    )?;
+    let pretrain_s = t0.elapsed().as_secs_f64();
+    eprintln!("      loss {:.4} -> {:.4}, {:.1} steps/s", s.first_loss, s.last_loss, s.steps_per_s);
+    for f in ["tokenizer.json", "norm_stats.json"] {
+        copy(&base.join(f), &model.join(f))?;
+    }
+    copy(&pre.join(MODEL_FILE), &model.join(MODEL_FILE))?;
+
+    eprintln!("[3/5] heads on the frozen backbone ({} steps each)", o.head_steps);
+    let heads: [(&str, Objective, usize); 4] = [
+        ("flow", Objective::Flow, 1),
+        ("l2", Objective::Cimle, 1),
+        ("cimle_m2", Objective::Cimle, 2),
+        ("cimle_m5", Objective::Cimle, 5),
+    ];
+    let mut trained = Vec::new();
+    for (i, (name, obj, m)) in heads.iter().enumerate() {
+        let t0 = Instant::now();
+        let tc = TrainConfig {
+            objective: *obj,
+            m: *m,
+            steps: o.head_steps,
+            batch_size: o.batch_size,
+            lr: 3e-4,
+            warmup: 50,
+            final_lr_frac: 0.05,
+            seed: 100 + i as u64,
+            ..Default::default()
+        };
+        let out = o.work.join("heads").join(name);
+        let s = run::run(
+            &cfg,
+            tc,
+            &samples,
+            &RunOptions {
+                out: out.clone(),
+                backbone_file: model.join(MODEL_FILE),
+                head_init: model.join(MODEL_FILE),
+                save_every: 0,
+                log_every: 10,
+                resume: false,
+                progress: o.progress,
+            },
+        )?;
+        let file = format!("{name}.safetensors");
+        copy(&out.join(HEAD_FILE), &model.join(&file))?;
+        eprintln!(
+            "      {name}: loss {:.4} -> {:.4}, {:.1} steps/s",
+            s.first_loss, s.last_loss, s.steps_per_s
+        );
+        trained.push((name.to_string(), file, t0.elapsed().as_secs_f64(), s.last_loss));
+    }
+    write_config(&model, Some("flow.safetensors"), Some("cimle_m2.safetensors"))?;
+
+    eprintln!("[4/5] evaluation");
+    let enc = crate::train::sample::SampleEncoder::from_checkpoint(&model)?;
+    let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(7);
+    let starts: Vec<[f32; 2]> = (0..o.observations).map(|_| task::random_start(&mut rng)).collect();
+    let plot_start = [0.5, 0.1];
+    let mut results = Vec::new();
+    let mut panels = Vec::new();
+    for (name, file, train_s, loss) in &trained {
+        let head_path = model.join(file);
+        let is_flow = name == "flow";
+        let engine = eval::engine_with(&model, (!is_flow).then_some(head_path.as_path()))?;
+        let expert = Checkpoint::open(&head_path, &cfg, Some(Part::Head))?.expert(&cfg, DType::F32, &Device::Cpu)?;
+        let head: Box<dyn ActionHead> = if is_flow {
+            Box::new(FlowHead::new("flow", expert, 10, 50)?)
+        } else {
+            Box::new(CimleHead::new("cimle", expert, CimleOutput::Residual)?)
+        };
+        let mut all = Vec::new();
+        for (k, st) in starts.iter().enumerate() {
+            for c in eval::sample_chunks(engine.backbone(), head.as_ref(), &enc, *st, o.samples, 1000 + k as u64)? {
+                all.push((c, *st));
+            }
+        }
+        let metrics = eval::mode_metrics(&all, VALID_RADIUS);
+        let engine_head = if is_flow { "flow" } else { "cimle" };
+        let cl = eval::closed_loop(&engine, engine_head, o.closed_loop_episodes, 8, 48, 99)?;
+        let hz = eval::frequency(&engine, engine_head, 40)?;
+        eprintln!(
+            "      {name}: valid {:.3}, left {:.3} right {:.3}, success {:.3}, {:.0} Hz",
+            metrics.valid_fraction, metrics.left, metrics.right, cl.success, hz
+        );
+        let plot_chunks = eval::sample_chunks(engine.backbone(), head.as_ref(), &enc, plot_start, 100, 5)?;
+        panels.push((plot_chunks, cl.paths.iter().take(30).cloned().collect::<Vec<_>>()));
+        results.push(HeadResult {
+            name: name.clone(),
+            file: file.clone(),
+            train_s: *train_s,
+            final_loss: *loss,
+            metrics,
+            closed_loop: cl,
+            hz,
+        });
+    }
+
+    eprintln!("[5/5] writing {}", o.docs.display());
+    plot::trajectories(&o.docs.join("mini-task.png"), &panels, plot_start)?;
+    let json = serde_json::json!({
+        "options": {
+            "episodes": o.episodes, "backbone_steps": o.backbone_steps, "head_steps": o.head_steps,
+            "batch_size": o.batch_size, "observations": o.observations, "samples": o.samples,
+            "closed_loop_episodes": o.closed_loop_episodes, "valid_radius": VALID_RADIUS,
+        },
+        "pretrain_s": pretrain_s,
+        "heads": results,
+        "total_s": t_all.elapsed().as_secs_f64(),
+    });
+    std::fs::write(o.docs.join("mini-task.json"), serde_json::to_string_pretty(&json)? + "\n")?;
+    std::fs::write(o.docs.join("mini-task.md"), report(o, &results, pretrain_s, t_all.elapsed().as_secs_f64()))?;
+
+    if let Some(dst) = &o.default_model {
+        std::fs::create_dir_all(dst)?;
+        for f in ["config.json", "model.safetensors", "flow.safetensors", "cimle_m2.safetensors", "tokenizer.json", "norm_stats.json"] {
+            copy(&model.join(f), &dst.join(f))?;
+        }
+        eprintln!("      default model -> {}", dst.display());
+    }
+    Ok(())
+}
+
+fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> String {
+    let mut s = String::new();
+    s.push_str("# Miniature of the paper's ablation (point robot, obstacle passed left or right)\n\n");
+    s.push_str("Generated by `imle-vla mini-task reproduce --out docs/` (do not edit by hand).\n\n");
+    s.push_str(&format!(
+        "Task: {} demonstrations, 50/50 left/right around an obstacle, chunk H = 16 absolute \
+         waypoints, 32x32 camera image + state in the prompt. Model: pi0.5 architecture \
+         (SigLIP 1 layer, VLM and expert 2 layers, width 64). Backbone: flow matching with the \
+         backbone trained for {} steps ({:.0} s). Each head: {} steps on the frozen backbone, \
+         batch {}, cIMLE heads initialised from the pretrained flow head. Mode metrics over {} \
+         start observations x {} samples; valid = max waypoint deviation from a demonstrated \
+         mode < {:.2} (3 sigma of the demonstrations' spread). Closed loop: {} episodes through \
+         the engine, 8 of 16 actions executed per query. Frequency: engine requests/s at batch \
+         1 on this machine's CPU. Total run {:.0} s.\n\n",
+        o.episodes, o.backbone_steps, pretrain_s, o.head_steps, o.batch_size, o.observations,
+        o.samples, VALID_RADIUS, o.closed_loop_episodes, total_s
+    ));
+    s.push_str("| head | valid fraction | left / right (all samples) | modes covered | balance (TV) | closed-loop success | collisions | inference Hz | train s | final loss |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
+    for h in r {
+        s.push_str(&format!(
+            "| {} | {:.3} | {:.3} / {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.0} | {:.0} | {:.4} |\n",
+            h.name, h.metrics.valid_fraction, h.metrics.left, h.metrics.right,
+            h.metrics.modes_covered, h.metrics.balance_tv, h.closed_loop.success,
+            h.closed_loop.collision, h.hz, h.train_s, h.final_loss
+        ));
+    }
+    s.push_str("\n![sampled trajectories](mini-task.png)\n\n");
+    s.push_str(&format!(
+        "Panels left to right: {}. Blue: 100 sampled chunks from the start (0.5, 0.1); grey: \
+         30 closed-loop episodes; red: obstacle; green: goal.\n",
+        r.iter().map(|h| h.name.as_str()).collect::<Vec<_>>().join(", ")
+    ));
+    s
+}

@@ -1,0 +1,13 @@
+//! Training the action heads (the paper's Algorithm 1, and pi0.5's flow matching for the flow
+//! head and the miniature's own backbone), LeRobot v3 datasets, and the miniature experiment.
+
+pub mod cli;
+pub mod lerobot;
+pub mod loss;
+pub mod mini;
+pub mod optim;
+pub mod run;
+pub mod sample;
+pub mod trainer;
+
+pub use trainer::{Objective, StepStats, TrainConfig, Trainer};

@@ -1,0 +1,132 @@
+//! Driving a training run: the loop with a progress bar (loss, steps/s), the JSONL log,
+//! periodic checkpoints of the head (and of the whole model when the backbone trains), resume.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use super::sample::Sample;
+use super::trainer::{TrainConfig, Trainer};
+use crate::model::Pi05Config;
+
+/// Files a run writes in its output directory.
+pub const HEAD_FILE: &str = "head.safetensors";
+pub const MODEL_FILE: &str = "model.safetensors";
+pub const STATE_DIR: &str = "state";
+pub const LOG_FILE: &str = "log.jsonl";
+
+pub struct RunOptions {
+    pub out: PathBuf,
+    /// Full checkpoint whose backbone is used (and trained, with `train_backbone`).
+    pub backbone_file: PathBuf,
+    /// Where the head's initial weights come from.
+    pub head_init: PathBuf,
+    pub save_every: u64,
+    pub log_every: u64,
+    pub resume: bool,
+    pub progress: bool,
+}
+
+pub struct RunSummary {
+    pub first_loss: f32,
+    pub last_loss: f32,
+    pub steps_per_s: f64,
+    pub step: u64,
+}
+
+fn save(tr: &Trainer, opts: &RunOptions) -> Result<()> {
+    candle_core::safetensors::save(&tr.head_tensors(), opts.out.join(HEAD_FILE))?;
+    if tr.tc.train_backbone {
+        candle_core::safetensors::save(
+            &tr.full_tensors(&opts.backbone_file)?,
+            opts.out.join(MODEL_FILE),
+        )?;
+    }
+    tr.save_state(&opts.out.join(STATE_DIR))
+}
+
+/// Train to `tc.steps` on `data` (resuming from `opts.out/state` when asked and present).
+pub fn run(cfg: &Pi05Config, tc: TrainConfig, data: &[Sample], opts: &RunOptions) -> Result<RunSummary> {
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let dev = Device::Cpu;
+    let mut tr = Trainer::new(cfg, &opts.backbone_file, &opts.head_init, tc, &dev)?;
+    let state = opts.out.join(STATE_DIR);
+    if opts.resume && state.join("state.json").exists() {
+        tr.load_state(&state)?;
+        tracing::info!(step = tr.step, "resumed");
+    }
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(opts.out.join(LOG_FILE))?;
+    let total = tr.tc.steps;
+    let pb = ProgressBar::with_draw_target(
+        Some(total),
+        if opts.progress {
+            ProgressDrawTarget::stderr()
+        } else {
+            ProgressDrawTarget::hidden()
+        },
+    );
+    pb.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]")
+            .expect("static template"),
+    );
+    pb.set_position(tr.step);
+    let t0 = Instant::now();
+    let start_step = tr.step;
+    let (mut first, mut last) = (f32::NAN, f32::NAN);
+    let mut ema_loss = f32::NAN;
+    while tr.step < total {
+        let s = tr.train_step(data)?;
+        if first.is_nan() {
+            first = s.loss;
+        }
+        last = s.loss;
+        ema_loss = if ema_loss.is_nan() { s.loss } else { 0.95 * ema_loss + 0.05 * s.loss };
+        let rate = (tr.step - start_step) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
+        pb.set_position(tr.step);
+        pb.set_message(format!("loss {ema_loss:.4} {rate:.1} steps/s"));
+        if opts.log_every > 0 && (tr.step % opts.log_every == 0 || tr.step == total) {
+            let line = serde_json::json!({
+                "step": s.step, "loss": s.loss, "loss_smoothed": ema_loss, "lr": s.lr,
+                "grad_norm": s.grad_norm, "steps_per_s": rate,
+                "elapsed_s": t0.elapsed().as_secs_f64(),
+            });
+            writeln!(log, "{line}")?;
+        }
+        if opts.save_every > 0 && tr.step % opts.save_every == 0 && tr.step < total {
+            save(&tr, opts)?;
+        }
+    }
+    pb.finish_and_clear();
+    save(&tr, opts)?;
+    Ok(RunSummary {
+        first_loss: first,
+        last_loss: last,
+        steps_per_s: (tr.step - start_step) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
+        step: tr.step,
+    })
+}
+
+/// The frames of a dataset as samples for the checkpoint in `dir`.
+pub fn load_samples(
+    ckpt_dir: &Path,
+    dataset: &Path,
+    camera_map: &[(String, String)],
+) -> Result<(super::sample::SampleEncoder, Vec<Sample>)> {
+    let enc = super::sample::SampleEncoder::from_checkpoint(ckpt_dir)?;
+    let ds = super::lerobot::Dataset::open(dataset)?;
+    let slots = ds.slot_map(camera_map)?;
+    let frames = ds.frames(enc.cfg.action_horizon, &slots);
+    let samples = frames
+        .iter()
+        .map(|f| enc.encode(f))
+        .collect::<Result<Vec<_>>>()?;
+    Ok((enc, samples))
+}

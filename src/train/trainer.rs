@@ -1,0 +1,481 @@
+//! The training loop's state: the (frozen or trainable) backbone, the trainable action head,
+//! the optimizer, and one step of cIMLE (Algorithm 1) or flow matching.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+use super::loss;
+use super::optim::{self, AdamW, AdamWConfig, Ema};
+use super::sample::Sample;
+use crate::model::attention::{LayerKv, PrefixCache};
+use crate::model::pi05::JointInputs;
+use crate::model::weights::{expected_tensors, Checkpoint, Part};
+use crate::model::{ActionExpert, CimleOutput, Pi05Backbone, Pi05Config, PrefixInputs};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Objective {
+    /// Algorithm 1: m candidates, nearest assignment, MSE on the winner.
+    Cimle,
+    /// pi0.5's flow matching.
+    Flow,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub objective: Objective,
+    /// Candidates per sample (1: plain L2 regression).
+    pub m: usize,
+    /// RS-IMLE rejection radius (Euclidean, normalised action space).
+    pub epsilon: Option<f32>,
+    pub output: CimleOutput,
+    pub steps: u64,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup: u64,
+    pub final_lr_frac: f64,
+    pub weight_decay: f64,
+    pub clip: f64,
+    pub ema: Option<f64>,
+    pub train_backbone: bool,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            objective: Objective::Cimle,
+            m: 2,
+            epsilon: None,
+            output: CimleOutput::Residual,
+            steps: 1000,
+            batch_size: 32,
+            lr: 1e-4,
+            warmup: 100,
+            final_lr_frac: 0.1,
+            weight_decay: 1e-6,
+            clip: 1.0,
+            ema: None,
+            train_backbone: false,
+            seed: 0,
+        }
+    }
+}
+
+/// What one step reports.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepStats {
+    pub step: u64,
+    pub loss: f32,
+    pub lr: f64,
+    pub grad_norm: f64,
+}
+
+pub struct Trainer {
+    pub cfg: Pi05Config,
+    pub tc: TrainConfig,
+    backbone: Pi05Backbone,
+    expert: ActionExpert,
+    /// Every trainable variable, sorted by name (head first, then the backbone if trained).
+    opt: AdamW,
+    ema: Option<Ema>,
+    pub step: u64,
+    dev: Device,
+}
+
+/// A VarMap holding `names` with the values `get` reads, created before the model so every
+/// value the model derives at construction already sees them.
+fn varmap_from(
+    names: &[(String, Vec<usize>)],
+    get: impl Fn(&str, &[usize]) -> Result<Tensor>,
+) -> Result<VarMap> {
+    let map = VarMap::new();
+    {
+        let mut data = map.data().lock().expect("fresh varmap");
+        for (name, shape) in names {
+            let t = get(name, shape).with_context(|| format!("initial value of {name}"))?;
+            data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+        }
+    }
+    Ok(map)
+}
+
+fn part_names(cfg: &Pi05Config, part: Part) -> Vec<(String, Vec<usize>)> {
+    expected_tensors(cfg)
+        .into_iter()
+        .filter(|(_, _, p)| *p == part)
+        .map(|(n, s, _)| (n, s))
+        .collect()
+}
+
+fn sorted_vars(map: &VarMap) -> Vec<(String, Var)> {
+    let mut v: Vec<(String, Var)> = map
+        .data()
+        .lock()
+        .expect("varmap lock")
+        .iter()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// The cache with every tensor cut from the graph: the prefix is a constant for the head.
+fn detach_cache(c: &PrefixCache) -> PrefixCache {
+    PrefixCache {
+        layers: c
+            .layers
+            .iter()
+            .map(|l| LayerKv {
+                k: l.k.detach(),
+                v: l.v.detach(),
+            })
+            .collect(),
+        key_bias: c.key_bias.detach(),
+        valid_len: c.valid_len.clone(),
+    }
+}
+
+impl Trainer {
+    /// Backbone from `backbone_file` and the head's initial weights from `head_file` (a full
+    /// checkpoint or a head file: e.g. the flow head a cIMLE head starts from).
+    pub fn new(
+        cfg: &Pi05Config,
+        backbone_file: &Path,
+        head_file: &Path,
+        tc: TrainConfig,
+        dev: &Device,
+    ) -> Result<Self> {
+        if tc.m == 0 {
+            bail!("--m must be at least 1");
+        }
+        if tc.batch_size == 0 {
+            bail!("batch size must be positive");
+        }
+        let head_ck = Checkpoint::open(head_file, cfg, Some(Part::Head))?;
+        let hvb = head_ck.var_builder(DType::F32, dev);
+        let head_map = varmap_from(&part_names(cfg, Part::Head), |n, s| Ok(hvb.get(s, n)?))?;
+        let expert = ActionExpert::new(cfg, VarBuilder::from_varmap(&head_map, DType::F32, dev))?;
+        let mut vars = sorted_vars(&head_map);
+        let bb_ck = Checkpoint::open(backbone_file, cfg, Some(Part::Backbone))?;
+        let backbone = if tc.train_backbone {
+            let bvb = bb_ck.var_builder(DType::F32, dev);
+            let map = varmap_from(&part_names(cfg, Part::Backbone), |n, s| Ok(bvb.get(s, n)?))?;
+            let b = Pi05Backbone::new(cfg, VarBuilder::from_varmap(&map, DType::F32, dev))?;
+            vars.extend(sorted_vars(&map));
+            b
+        } else {
+            bb_ck.backbone(cfg, DType::F32, dev)?
+        };
+        let opt = AdamW::new(
+            vars,
+            AdamWConfig {
+                weight_decay: tc.weight_decay,
+                ..Default::default()
+            },
+        )?;
+        let ema = match tc.ema {
+            Some(d) => Some(Ema::new(opt.vars(), d)?),
+            None => None,
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            tc,
+            backbone,
+            expert,
+            opt,
+            ema,
+            step: 0,
+            dev: dev.clone(),
+        })
+    }
+
+    pub fn expert(&self) -> &ActionExpert {
+        &self.expert
+    }
+
+    pub fn backbone(&self) -> &Pi05Backbone {
+        &self.backbone
+    }
+
+    pub fn vars(&self) -> &[(String, Var)] {
+        self.opt.vars()
+    }
+
+    /// The RNG of one step: a function of the seed and the step only, so a resumed run draws
+    /// exactly what an uninterrupted one would.
+    fn step_rng(&self) -> StdRng {
+        StdRng::seed_from_u64(self.tc.seed ^ self.step.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+    }
+
+    fn normals(&self, rng: &mut StdRng, shape: (usize, usize, usize)) -> Result<Tensor> {
+        let n = shape.0 * shape.1 * shape.2;
+        let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
+        Ok(Tensor::from_vec(v, shape, &self.dev)?)
+    }
+
+    fn targets(&self, batch: &[&Sample]) -> Result<Tensor> {
+        let (h, d) = (self.cfg.action_horizon, self.cfg.action_dim);
+        let mut a = Vec::with_capacity(batch.len() * h * d);
+        for s in batch {
+            if s.actions.len() != h * d {
+                bail!("sample has {} action values, expected {}", s.actions.len(), h * d);
+            }
+            a.extend_from_slice(&s.actions);
+        }
+        Ok(Tensor::from_vec(a, (batch.len(), h, d), &self.dev)?)
+    }
+
+    /// The prefix K/V of the batch, without gradient.
+    pub fn prefix(&self, batch: &[&Sample]) -> Result<PrefixCache> {
+        let s = self.cfg.vision.image_size;
+        let mut pix = Vec::new();
+        let mut per = Vec::with_capacity(batch.len());
+        let mut toks = Vec::with_capacity(batch.len());
+        for smp in batch {
+            let present: Vec<&Vec<f32>> = smp.images.iter().flatten().collect();
+            per.push(present.len());
+            for p in present {
+                pix.extend_from_slice(p);
+            }
+            toks.push(smp.tokens.clone());
+        }
+        let n: usize = per.iter().sum();
+        let images = if n > 0 {
+            Some(Tensor::from_vec(pix, (n, 3, s, s), &self.dev)?)
+        } else {
+            None
+        };
+        let out = self.backbone.prefix(
+            &PrefixInputs {
+                images: images.as_ref(),
+                images_per_obs: &per,
+                tokens: &toks,
+            },
+            false,
+        )?;
+        Ok(detach_cache(&out.cache))
+    }
+
+    /// The generator `G(prefix, z)` for `rows_per_obs` noise rows per observation.
+    pub fn generate(&self, cache: &PrefixCache, z: &Tensor, rows_per_obs: usize) -> Result<Tensor> {
+        let ctx = self.expert.suffix_context(cache, rows_per_obs)?;
+        let v = self.expert.velocity(&ctx, z, &self.expert.condition(&[1.0])?)?;
+        Ok(loss::generator_output(z, v, self.tc.output)?)
+    }
+
+    /// The cIMLE loss of a batch (Algorithm 1, steps 1-4); also returns the winners.
+    pub fn cimle_loss(&self, batch: &[&Sample], rng: &mut StdRng) -> Result<(Tensor, Vec<usize>)> {
+        let (b, h, d) = (batch.len(), self.cfg.action_horizon, self.cfg.action_dim);
+        let m = self.tc.m;
+        let target = self.targets(batch)?;
+        let cache = self.prefix(batch)?;
+        let z = self.normals(rng, (b * m, h, d))?;
+        let (z_win, winners) = if m == 1 {
+            (z, vec![0; b])
+        } else {
+            // All b*m candidates in one pass against the shared cache; only the choice is kept.
+            let cands = self.generate(&cache, &z, m)?.detach();
+            let dist = loss::candidate_distances(&cands, &target, m)?;
+            let w = loss::assign_nearest(&dist, self.tc.epsilon);
+            let idx: Vec<u32> = w.iter().enumerate().map(|(i, &j)| (i * m + j) as u32).collect();
+            let idx = Tensor::from_vec(idx, b, &self.dev)?;
+            (z.index_select(&idx, 0)?, w)
+        };
+        let pred = self.generate(&cache, &z_win, 1)?;
+        Ok((loss::mse(&pred, &target)?, winners))
+    }
+
+    /// The flow-matching loss of a batch (through the joint pass when the backbone trains).
+    pub fn flow_loss(&self, batch: &[&Sample], rng: &mut StdRng) -> Result<Tensor> {
+        let (b, h, d) = (batch.len(), self.cfg.action_horizon, self.cfg.action_dim);
+        let target = self.targets(batch)?;
+        let noise = self.normals(rng, (b, h, d))?;
+        let t = loss::sample_flow_times(rng, b);
+        if self.tc.train_backbone {
+            let s = self.cfg.vision.image_size;
+            let slots = batch.iter().map(|x| x.images.len()).max().unwrap_or(0);
+            let mut images = Vec::new();
+            let mut masks = Vec::new();
+            for slot in 0..slots {
+                let mut px = Vec::with_capacity(b * 3 * s * s);
+                let mut mk = Vec::with_capacity(b);
+                for smp in batch {
+                    match smp.images.get(slot).and_then(|x| x.as_ref()) {
+                        Some(p) => {
+                            px.extend_from_slice(p);
+                            mk.push(true);
+                        }
+                        None => {
+                            px.extend(std::iter::repeat_n(-1f32, 3 * s * s));
+                            mk.push(false);
+                        }
+                    }
+                }
+                if mk.iter().any(|&x| x) {
+                    images.push(Tensor::from_vec(px, (b, 3, s, s), &self.dev)?);
+                    masks.push(mk);
+                }
+            }
+            let len = batch.iter().map(|x| x.tokens.len()).max().unwrap_or(0);
+            let tokens: Vec<Vec<u32>> = batch
+                .iter()
+                .map(|x| {
+                    let mut t = x.tokens.clone();
+                    t.resize(len, 0);
+                    t
+                })
+                .collect();
+            let tmasks: Vec<Vec<bool>> = batch
+                .iter()
+                .map(|x| (0..len).map(|i| i < x.tokens.len()).collect())
+                .collect();
+            let inp = JointInputs {
+                images: &images,
+                image_masks: &masks,
+                tokens: &tokens,
+                token_masks: &tmasks,
+            };
+            let l = loss::flow_loss_joint(&self.backbone, &self.expert, &inp, &noise, &target, &t)?;
+            return Ok(l.mean_all()?);
+        }
+        let cache = self.prefix(batch)?;
+        let ctx = self.expert.suffix_context(&cache, 1)?;
+        let (x_t, u) = loss::flow_point(&noise, &target, &t)?;
+        let v = self.expert.velocity(&ctx, &x_t, &self.expert.condition(&t)?)?;
+        Ok(loss::mse(&v, &u)?)
+    }
+
+    /// One optimisation step on a batch drawn from `data` with this step's RNG.
+    pub fn train_step(&mut self, data: &[Sample]) -> Result<StepStats> {
+        if data.is_empty() {
+            bail!("no training samples");
+        }
+        let mut rng = self.step_rng();
+        let batch: Vec<&Sample> = (0..self.tc.batch_size)
+            .map(|_| &data[rng.random_range(0..data.len())])
+            .collect();
+        let loss = match self.tc.objective {
+            Objective::Cimle => self.cimle_loss(&batch, &mut rng)?.0,
+            Objective::Flow => self.flow_loss(&batch, &mut rng)?,
+        };
+        let loss_v = loss.to_scalar::<f32>()?;
+        if !loss_v.is_finite() {
+            bail!("loss is {loss_v} at step {}", self.step);
+        }
+        let grads = loss.backward()?;
+        let norm = optim::grad_norm(&grads, self.opt.vars())?;
+        let tc = &self.tc;
+        let lr = optim::lr_at(self.step, tc.lr, tc.warmup, tc.steps, tc.final_lr_frac);
+        self.opt.step(&grads, lr, optim::clip_scale(norm, tc.clip))?;
+        if let Some(e) = &mut self.ema {
+            e.update(self.opt.vars())?;
+        }
+        self.step += 1;
+        Ok(StepStats {
+            step: self.step,
+            loss: loss_v,
+            lr,
+            grad_norm: norm,
+        })
+    }
+
+    /// The weights to publish: the EMA when enabled, else the live ones, by tensor name.
+    pub fn published(&self) -> HashMap<String, Tensor> {
+        let vars = self.opt.vars();
+        match &self.ema {
+            Some(e) => vars
+                .iter()
+                .zip(&e.shadow)
+                .map(|((n, _), t)| (n.clone(), t.clone()))
+                .collect(),
+            None => vars
+                .iter()
+                .map(|(n, v)| (n.clone(), v.as_tensor().detach()))
+                .collect(),
+        }
+    }
+
+    /// The head's published weights alone (pi0.5 names: a server cimle/flow head file).
+    pub fn head_tensors(&self) -> HashMap<String, Tensor> {
+        let head: std::collections::HashSet<String> =
+            part_names(&self.cfg, Part::Head).into_iter().map(|(n, _)| n).collect();
+        self.published()
+            .into_iter()
+            .filter(|(n, _)| head.contains(n))
+            .collect()
+    }
+
+    /// A full checkpoint file: the trained backbone (when trained) or the frozen one's tensors
+    /// from `backbone_file`, plus the published head.
+    pub fn full_tensors(&self, backbone_file: &Path) -> Result<HashMap<String, Tensor>> {
+        let mut out = self.published();
+        if !self.tc.train_backbone {
+            let ck = Checkpoint::open(backbone_file, &self.cfg, Some(Part::Backbone))?;
+            let vb = ck.var_builder(DType::F32, &Device::Cpu);
+            for (n, s) in part_names(&self.cfg, Part::Backbone) {
+                out.insert(n.clone(), vb.get(s.as_slice(), &n)?);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Everything a resumed run needs: live weights, optimizer moments, EMA, step.
+    pub fn save_state(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir)?;
+        let live: HashMap<String, Tensor> = self
+            .opt
+            .vars()
+            .iter()
+            .map(|(n, v)| (n.clone(), v.as_tensor().detach()))
+            .collect();
+        candle_core::safetensors::save(&live, dir.join("live.safetensors"))?;
+        let mut st = self.opt.state();
+        if let Some(e) = &self.ema {
+            for ((n, _), t) in self.opt.vars().iter().zip(&e.shadow) {
+                st.insert(format!("ema.{n}"), t.clone());
+            }
+        }
+        candle_core::safetensors::save(&st, dir.join("optimizer.safetensors"))?;
+        let meta = serde_json::json!({"step": self.step, "adam_t": self.opt.t, "config": self.tc});
+        std::fs::write(dir.join("state.json"), serde_json::to_string_pretty(&meta)?)?;
+        Ok(())
+    }
+
+    /// Restore a state written by [`Trainer::save_state`] into this (identically built) trainer.
+    pub fn load_state(&mut self, dir: &Path) -> Result<()> {
+        let meta: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("state.json"))
+                .with_context(|| format!("no training state in {}", dir.display()))?,
+        )?;
+        let step = meta["step"].as_u64().context("state.json: step")?;
+        let adam_t = meta["adam_t"].as_u64().context("state.json: adam_t")?;
+        let live = candle_core::safetensors::load(dir.join("live.safetensors"), &self.dev)?;
+        for (n, v) in self.opt.vars() {
+            let t = live
+                .get(n)
+                .with_context(|| format!("saved state lacks {n} (trained another way?)"))?;
+            v.set(t)?;
+        }
+        let st = candle_core::safetensors::load(dir.join("optimizer.safetensors"), &self.dev)?;
+        self.opt.load_state(&st, adam_t)?;
+        if let Some(e) = &mut self.ema {
+            for (i, (n, _)) in self.opt.vars().iter().enumerate() {
+                e.shadow[i] = st
+                    .get(&format!("ema.{n}"))
+                    .with_context(|| format!("saved state has no EMA of {n}"))?
+                    .clone();
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}
