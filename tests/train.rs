@@ -12,7 +12,7 @@ use imle_vla::model::Pi05Config;
 use imle_vla::train::lerobot::Dataset;
 use imle_vla::train::mini;
 use imle_vla::train::sample::Sample;
-use imle_vla::train::{loss, Objective, TrainConfig, Trainer};
+use imle_vla::train::{loss, TrainConfig, Trainer};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -35,7 +35,12 @@ fn trainer(ck: &Path, tc: TrainConfig) -> Trainer {
 fn snapshot(tr: &Trainer) -> HashMap<String, Vec<f32>> {
     tr.vars()
         .iter()
-        .map(|(n, v)| (n.clone(), v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()))
+        .map(|(n, v)| {
+            (
+                n.clone(),
+                v.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+            )
+        })
         .collect()
 }
 
@@ -43,16 +48,26 @@ fn snapshot(tr: &Trainer) -> HashMap<String, Vec<f32>> {
 fn m1_loss_is_plain_mse_of_the_generator() {
     let tmp = tempfile::tempdir().unwrap();
     let (ck, samples) = setup(tmp.path());
-    let tr = trainer(&ck, TrainConfig { m: 1, ..Default::default() });
+    let tr = trainer(
+        &ck,
+        TrainConfig {
+            m: 1,
+            ..Default::default()
+        },
+    );
     let batch: Vec<&Sample> = samples.iter().step_by(17).take(4).collect();
-    let (l, winners) = tr.cimle_loss(&batch, &mut StdRng::seed_from_u64(9)).unwrap();
+    let (l, winners) = tr
+        .cimle_loss(&batch, &mut StdRng::seed_from_u64(9))
+        .unwrap();
     assert_eq!(winners, vec![0; 4]);
 
     // The same noise, through the expert by hand: mean((z - v(z, 1) - a)^2).
     let cfg = mini::mini_config();
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
     let mut rng = StdRng::seed_from_u64(9);
-    let z: Vec<f32> = (0..4 * h * d).map(|_| StandardNormal.sample(&mut rng)).collect();
+    let z: Vec<f32> = (0..4 * h * d)
+        .map(|_| StandardNormal.sample(&mut rng))
+        .collect();
     let z = Tensor::from_vec(z, (4, h, d), &Device::Cpu).unwrap();
     let cache = tr.prefix(&batch).unwrap();
     let ctx = tr.expert().suffix_context(&cache, 1).unwrap();
@@ -61,8 +76,18 @@ fn m1_loss_is_plain_mse_of_the_generator() {
         .velocity(&ctx, &z, &tr.expert().condition(&[1.0]).unwrap())
         .unwrap();
     let a: Vec<f32> = batch.iter().flat_map(|s| s.actions.clone()).collect();
-    let pred = (z - v).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let want = pred.iter().zip(&a).map(|(p, t)| (p - t).powi(2)).sum::<f32>() / a.len() as f32;
+    let pred = (z - v)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    let want = pred
+        .iter()
+        .zip(&a)
+        .map(|(p, t)| (p - t).powi(2))
+        .sum::<f32>()
+        / a.len() as f32;
     let got = l.to_scalar::<f32>().unwrap();
     assert!((got - want).abs() < 1e-5 * want.max(1.0), "{got} vs {want}");
 }
@@ -72,14 +97,24 @@ fn cimle_winners_are_the_nearest_of_the_generated_candidates() {
     let tmp = tempfile::tempdir().unwrap();
     let (ck, samples) = setup(tmp.path());
     let m = 5;
-    let tr = trainer(&ck, TrainConfig { m, ..Default::default() });
+    let tr = trainer(
+        &ck,
+        TrainConfig {
+            m,
+            ..Default::default()
+        },
+    );
     let batch: Vec<&Sample> = samples.iter().step_by(11).take(3).collect();
-    let (_, winners) = tr.cimle_loss(&batch, &mut StdRng::seed_from_u64(4)).unwrap();
+    let (_, winners) = tr
+        .cimle_loss(&batch, &mut StdRng::seed_from_u64(4))
+        .unwrap();
     // Regenerate the candidates from the same noise and check each winner by brute force.
     let cfg = mini::mini_config();
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
     let mut rng = StdRng::seed_from_u64(4);
-    let z: Vec<f32> = (0..3 * m * h * d).map(|_| StandardNormal.sample(&mut rng)).collect();
+    let z: Vec<f32> = (0..3 * m * h * d)
+        .map(|_| StandardNormal.sample(&mut rng))
+        .collect();
     let z = Tensor::from_vec(z, (3 * m, h, d), &Device::Cpu).unwrap();
     let cands = tr.generate(&tr.prefix(&batch).unwrap(), &z, m).unwrap();
     let c = cands.flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -87,7 +122,10 @@ fn cimle_winners_are_the_nearest_of_the_generated_candidates() {
         let dist: Vec<f32> = (0..m)
             .map(|j| {
                 let row = &c[(i * m + j) * h * d..(i * m + j + 1) * h * d];
-                row.iter().zip(&s.actions).map(|(x, y)| (x - y).powi(2)).sum()
+                row.iter()
+                    .zip(&s.actions)
+                    .map(|(x, y)| (x - y).powi(2))
+                    .sum()
             })
             .collect();
         let best = (0..m).min_by(|&a, &b| dist[a].total_cmp(&dist[b])).unwrap();
@@ -133,7 +171,10 @@ fn a_cimle_step_changes_only_head_weights() {
             assert!(after[n] == *b, "backbone tensor {n} changed");
         }
     }
-    assert!(head_changed > head.len() / 2, "only {head_changed} head tensors moved");
+    assert!(
+        head_changed > head.len() / 2,
+        "only {head_changed} head tensors moved"
+    );
 }
 
 #[test]
@@ -152,7 +193,9 @@ fn training_loss_decreases() {
             ..Default::default()
         },
     );
-    let losses: Vec<f32> = (0..60).map(|_| tr.train_step(&data).unwrap().loss).collect();
+    let losses: Vec<f32> = (0..60)
+        .map(|_| tr.train_step(&data).unwrap().loss)
+        .collect();
     let first = losses[..10].iter().sum::<f32>() / 10.0;
     let last = losses[50..].iter().sum::<f32>() / 10.0;
     assert!(last < 0.5 * first, "loss {first} -> {last}");
@@ -191,12 +234,23 @@ fn resumed_training_continues_from_the_saved_step() {
     assert_eq!(resumed.step, 8);
     let (a, b) = (snapshot(&straight), snapshot(&resumed));
     for (n, x) in &a {
-        let d = x.iter().zip(&b[n]).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+        let d = x
+            .iter()
+            .zip(&b[n])
+            .map(|(p, q)| (p - q).abs())
+            .fold(0f32, f32::max);
         assert!(d < 1e-6, "{n} differs by {d} after resuming");
     }
     let (pa, pb) = (straight.head_tensors(), resumed.head_tensors());
     for (n, t) in &pa {
-        let d = (t - &pb[n]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (t - &pb[n])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-6, "EMA of {n} differs by {d}");
     }
 }
@@ -211,7 +265,13 @@ fn flow_loss_matches_the_fixture_forward_loss() {
     let expert = ck.expert(&cfg, DType::F32, &dev).unwrap();
     let t = candle_core::safetensors::load(dir.join("inputs.safetensors"), &dev).unwrap();
     let out = candle_core::safetensors::load(dir.join("outputs.safetensors"), &dev).unwrap();
-    let mask = |k: &str| -> Vec<bool> { t[k].to_vec1::<u8>().unwrap().into_iter().map(|m| m != 0).collect() };
+    let mask = |k: &str| -> Vec<bool> {
+        t[k].to_vec1::<u8>()
+            .unwrap()
+            .into_iter()
+            .map(|m| m != 0)
+            .collect()
+    };
     let tokens: Vec<Vec<u32>> = t["tokens"]
         .to_vec2::<i64>()
         .unwrap()
@@ -233,9 +293,20 @@ fn flow_loss_matches_the_fixture_forward_loss() {
         token_masks: &token_masks,
     };
     let times = t["fwd_time"].to_vec1::<f32>().unwrap();
-    let l = loss::flow_loss_joint(&backbone, &expert, &inp, &t["noise"], &t["actions"], &times).unwrap();
-    let d = (l - &out["forward_loss"]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-    assert!(d < 1e-4, "per-element flow loss differs from forward_loss by {d}");
+    let l = loss::flow_loss_joint(&backbone, &expert, &inp, &t["noise"], &t["actions"], &times)
+        .unwrap();
+    let d = (l - &out["forward_loss"])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(
+        d < 1e-4,
+        "per-element flow loss differs from forward_loss by {d}"
+    );
 }
 
 #[test]
@@ -253,15 +324,23 @@ fn lerobot_round_trip_clamps_chunks_at_episode_end() {
     let frames = d.frames(16, &slots);
     assert_eq!(frames.len(), 2 * mini::task::EPISODE_STEPS);
     let last = &frames[frames.len() - 1];
-    assert!(last.actions.iter().all(|a| *a == e.actions[e.actions.len() - 1]));
+    assert!(last
+        .actions
+        .iter()
+        .all(|a| *a == e.actions[e.actions.len() - 1]));
     let mid = &frames[mini::task::EPISODE_STEPS + 3];
     assert_eq!(mid.actions[0], e.actions[3]);
     assert_eq!(mid.actions[15], e.actions[18]);
     assert_eq!(mid.state, e.states[3]);
     // PNG bytes survive the parquet round trip exactly.
-    assert_eq!(mid.images["base_0_rgb"], mini::task::render([e.states[3][0], e.states[3][1]]));
+    assert_eq!(
+        mid.images["base_0_rgb"],
+        mini::task::render([e.states[3][0], e.states[3][1]])
+    );
     // A missing dataset is a clear error.
-    let err = Dataset::open(&tmp.path().join("nope")).unwrap_err().to_string();
+    let err = Dataset::open(&tmp.path().join("nope"))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("info.json"), "{err}");
 }
 
@@ -269,7 +348,15 @@ fn lerobot_round_trip_clamps_chunks_at_episode_end() {
 fn a_trained_head_file_serves_as_the_cimle_head() {
     let tmp = tempfile::tempdir().unwrap();
     let (ck, samples) = setup(tmp.path());
-    let mut tr = trainer(&ck, TrainConfig { batch_size: 4, lr: 1e-2, warmup: 0, ..Default::default() });
+    let mut tr = trainer(
+        &ck,
+        TrainConfig {
+            batch_size: 4,
+            lr: 1e-2,
+            warmup: 0,
+            ..Default::default()
+        },
+    );
     for _ in 0..3 {
         tr.train_step(&samples).unwrap();
     }
@@ -277,14 +364,34 @@ fn a_trained_head_file_serves_as_the_cimle_head() {
     candle_core::safetensors::save(&tr.head_tensors(), &head).unwrap();
     Checkpoint::open(&head, &mini::mini_config(), Some(Part::Head)).unwrap();
     let run = |cimle: Option<PathBuf>| {
-        let e = Engine::load(&ck, EngineOptions { cimle_weights: cimle, force_cpu: true, ..Default::default() }).unwrap();
+        let e = Engine::load(
+            &ck,
+            EngineOptions {
+                cimle_weights: cimle,
+                force_cpu: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let mut obs = e.example_observation();
         obs.state = vec![0.5, 0.1];
-        let p = InferParams { head: Some("cimle".into()), noise: NoiseSource::Seed(3), ..Default::default() };
-        let r = e.infer_batch(vec![e.prepare(&obs, &p).unwrap()]).pop().unwrap().unwrap();
+        let p = InferParams {
+            head: Some("cimle".into()),
+            noise: NoiseSource::Seed(3),
+            ..Default::default()
+        };
+        let r = e
+            .infer_batch(vec![e.prepare(&obs, &p).unwrap()])
+            .pop()
+            .unwrap()
+            .unwrap();
         assert_eq!(r.actions.len(), 16 * 2);
         assert!(r.actions.iter().all(|x| x.is_finite()));
         r.actions
     };
-    assert_ne!(run(None), run(Some(head)), "the trained head file was not used");
+    assert_ne!(
+        run(None),
+        run(Some(head)),
+        "the trained head file was not used"
+    );
 }

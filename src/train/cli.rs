@@ -94,7 +94,11 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let cfg = ck.model.resolve()?;
     let weights = a.checkpoint.join(&ck.weights);
     let (_, samples) = run::load_samples(&a.checkpoint, &a.dataset, &a.cameras)?;
-    eprintln!("{} training frames from {}", samples.len(), a.dataset.display());
+    eprintln!(
+        "{} training frames from {}",
+        samples.len(),
+        a.dataset.display()
+    );
     let tc = TrainConfig {
         objective: a.objective,
         m: a.m,

@@ -24,6 +24,15 @@ use super::sample::RawFrame;
 use crate::preprocess::image::RgbImage;
 use crate::preprocess::robot::MODEL_SLOTS;
 
+/// One frame as read from a data file: frame index, images by key, state, action, task index.
+type FrameRow = (
+    i64,
+    Option<BTreeMap<String, RgbImage>>,
+    Vec<f32>,
+    Vec<f32>,
+    i64,
+);
+
 /// One episode's frames, in frame order.
 #[derive(Clone, Debug, Default)]
 pub struct Episode {
@@ -168,7 +177,9 @@ fn read_tasks(root: &Path) -> Result<BTreeMap<i64, String>> {
             .column_by_name("task")
             .or_else(|| b.column_by_name("__index_level_0__"))
             .with_context(|| format!("{}: no `task` column", path.display()))?;
-        let s = col.as_string_opt::<i32>().with_context(|| format!("{}: task is not text", path.display()))?;
+        let s = col
+            .as_string_opt::<i32>()
+            .with_context(|| format!("{}: task is not text", path.display()))?;
         for (i, t) in idx.iter().enumerate() {
             out.insert(*t, s.value(i).to_string());
         }
@@ -254,7 +265,12 @@ fn read_videos(
                     let start = (from[i] as f64 * fps).round() as usize;
                     let end = start + lens[i] as usize;
                     if end > frames.len() {
-                        bail!("{}: episode {} needs frames {start}..{end}, file has {}", vp.display(), eps[i], frames.len());
+                        bail!(
+                            "{}: episode {} needs frames {start}..{end}, file has {}",
+                            vp.display(),
+                            eps[i],
+                            frames.len()
+                        );
                     }
                     out.insert((eps[i], key.clone()), frames[start..end].to_vec());
                 }
@@ -268,17 +284,25 @@ impl Dataset {
     /// Read a LeRobot v3 dataset directory.
     pub fn open(root: &Path) -> Result<Self> {
         let info_path = root.join("meta/info.json");
-        let info: Value = serde_json::from_str(
-            &std::fs::read_to_string(&info_path)
-                .with_context(|| format!("cannot read {} (not a LeRobot dataset?)", info_path.display()))?,
-        )
-        .with_context(|| format!("{} is not JSON", info_path.display()))?;
+        let info: Value =
+            serde_json::from_str(&std::fs::read_to_string(&info_path).with_context(|| {
+                format!(
+                    "cannot read {} (not a LeRobot dataset?)",
+                    info_path.display()
+                )
+            })?)
+            .with_context(|| format!("{} is not JSON", info_path.display()))?;
         let version = info["codebase_version"].as_str().unwrap_or("");
         if !version.starts_with("v3") {
-            bail!("{}: codebase_version `{version}`; only LeRobot v3 datasets are read", info_path.display());
+            bail!(
+                "{}: codebase_version `{version}`; only LeRobot v3 datasets are read",
+                info_path.display()
+            );
         }
         let fps = info["fps"].as_f64().unwrap_or(10.0);
-        let features = info["features"].as_object().context("info.json: no features")?;
+        let features = info["features"]
+            .as_object()
+            .context("info.json: no features")?;
         let mut image_keys = Vec::new();
         let mut video_keys = Vec::new();
         for (k, f) in features {
@@ -294,8 +318,7 @@ impl Dataset {
         } else {
             read_videos(root, &info, &video_keys, fps)?
         };
-        let mut by_ep: BTreeMap<i64, Vec<(i64, Option<BTreeMap<String, RgbImage>>, Vec<f32>, Vec<f32>, i64)>> =
-            BTreeMap::new();
+        let mut by_ep: BTreeMap<i64, Vec<FrameRow>> = BTreeMap::new();
         let files = parquet_files(&root.join("data"))?;
         if files.is_empty() {
             bail!("{}: no parquet files under data/", root.display());
@@ -314,7 +337,13 @@ impl Dataset {
                     }
                 }
                 for (i, im) in imgs.into_iter().enumerate() {
-                    by_ep.entry(ep[i]).or_default().push((fi[i], Some(im), st[i].clone(), ac[i].clone(), ti[i]));
+                    by_ep.entry(ep[i]).or_default().push((
+                        fi[i],
+                        Some(im),
+                        st[i].clone(),
+                        ac[i].clone(),
+                        ti[i],
+                    ));
                 }
             }
         }
@@ -324,7 +353,9 @@ impl Dataset {
             let task_index = frames[0].4;
             let task = tasks
                 .get(&task_index)
-                .with_context(|| format!("episode {idx}: task index {task_index} not in tasks.parquet"))?
+                .with_context(|| {
+                    format!("episode {idx}: task index {task_index} not in tasks.parquet")
+                })?
                 .clone();
             let mut e = Episode {
                 index: idx,
@@ -337,7 +368,12 @@ impl Dataset {
                     let v = &videos
                         .get(&(idx, k.clone()))
                         .with_context(|| format!("episode {idx} has no video for {k}"))?;
-                    im.insert(k.clone(), v.get(n).with_context(|| format!("episode {idx}: video {k} too short"))?.clone());
+                    im.insert(
+                        k.clone(),
+                        v.get(n)
+                            .with_context(|| format!("episode {idx}: video {k} too short"))?
+                            .clone(),
+                    );
                 }
                 e.images.push(im);
                 e.states.push(s);
@@ -373,7 +409,10 @@ impl Dataset {
         let mut out = BTreeMap::new();
         for (k, s) in map {
             if !MODEL_SLOTS.contains(&s.as_str()) {
-                bail!("camera map: `{s}` is not a model slot ({})", MODEL_SLOTS.join(", "));
+                bail!(
+                    "camera map: `{s}` is not a model slot ({})",
+                    MODEL_SLOTS.join(", ")
+                );
             }
             out.insert(k.clone(), s.clone());
         }
@@ -404,7 +443,9 @@ impl Dataset {
         for e in &self.episodes {
             let n = e.actions.len();
             for t in 0..n {
-                let actions = (0..horizon).map(|k| e.actions[(t + k).min(n - 1)].clone()).collect();
+                let actions = (0..horizon)
+                    .map(|k| e.actions[(t + k).min(n - 1)].clone())
+                    .collect();
                 let images = e.images[t]
                     .iter()
                     .filter_map(|(k, im)| slots.get(k).map(|s| (s.clone(), im.clone())))
@@ -424,7 +465,11 @@ impl Dataset {
 /// Write `episodes` (images under their dataset keys, PNG-encoded) as a LeRobot v3 dataset.
 pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &str) -> Result<()> {
     let first = episodes.first().context("no episodes to write")?;
-    let cams: Vec<String> = first.images.first().map(|m| m.keys().cloned().collect()).unwrap_or_default();
+    let cams: Vec<String> = first
+        .images
+        .first()
+        .map(|m| m.keys().cloned().collect())
+        .unwrap_or_default();
     let (sd, ad) = (first.states[0].len(), first.actions[0].len());
     let mut tasks: Vec<String> = Vec::new();
     for e in episodes {
@@ -439,7 +484,13 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
         Field::new("bytes", DataType::Binary, true),
         Field::new("path", DataType::Utf8, true),
     ]));
-    let list = |n: &str| Field::new(n, DataType::List(Arc::new(Field::new("item", DataType::Float32, true))), false);
+    let list = |n: &str| {
+        Field::new(
+            n,
+            DataType::List(Arc::new(Field::new("item", DataType::Float32, true))),
+            false,
+        )
+    };
     let mut fields = Vec::new();
     for c in &cams {
         fields.push(Field::new(c, img_type.clone(), false));
@@ -452,11 +503,19 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
     }
     let schema = Arc::new(Schema::new(fields));
 
-    let mut img_cols: Vec<(BinaryBuilder, StringBuilder)> = cams.iter().map(|_| (BinaryBuilder::new(), StringBuilder::new())).collect();
+    let mut img_cols: Vec<(BinaryBuilder, StringBuilder)> = cams
+        .iter()
+        .map(|_| (BinaryBuilder::new(), StringBuilder::new()))
+        .collect();
     let mut state = ListBuilder::new(Float32Builder::new());
     let mut action = ListBuilder::new(Float32Builder::new());
     let mut ts = Float32Builder::new();
-    let (mut fi, mut ei, mut gi, mut ti) = (Int64Builder::new(), Int64Builder::new(), Int64Builder::new(), Int64Builder::new());
+    let (mut fi, mut ei, mut gi, mut ti) = (
+        Int64Builder::new(),
+        Int64Builder::new(),
+        Int64Builder::new(),
+        Int64Builder::new(),
+    );
     let mut ep_rows = Vec::new();
     let mut global = 0i64;
     for e in episodes {
@@ -464,7 +523,9 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
         let start = global;
         for t in 0..e.actions.len() {
             for (c, (b, p)) in cams.iter().zip(img_cols.iter_mut()) {
-                let im = e.images[t].get(c).with_context(|| format!("episode {} frame {t} lacks camera {c}", e.index))?;
+                let im = e.images[t]
+                    .get(c)
+                    .with_context(|| format!("episode {} frame {t} lacks camera {c}", e.index))?;
                 let mut png = Vec::new();
                 im.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)?;
                 b.append_value(&png);
@@ -490,7 +551,10 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
                 DataType::Struct(f) => f.clone(),
                 _ => unreachable!(),
             },
-            vec![Arc::new(b.finish()) as ArrayRef, Arc::new(p.finish()) as ArrayRef],
+            vec![
+                Arc::new(b.finish()) as ArrayRef,
+                Arc::new(p.finish()) as ArrayRef,
+            ],
             None,
         );
         cols.push(Arc::new(s));
@@ -501,7 +565,10 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
     for mut b in [fi, ei, gi, ti] {
         cols.push(Arc::new(b.finish()));
     }
-    write_parquet(&root.join("data/chunk-000/file-000.parquet"), RecordBatch::try_new(schema, cols)?)?;
+    write_parquet(
+        &root.join("data/chunk-000/file-000.parquet"),
+        RecordBatch::try_new(schema, cols)?,
+    )?;
 
     let mut tb = StringBuilder::new();
     let mut tib = Int64Builder::new();
@@ -518,8 +585,20 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
         RecordBatch::try_new(tschema, vec![Arc::new(tib.finish()), Arc::new(tb.finish())])?,
     )?;
 
-    let names = ["episode_index", "length", "dataset_from_index", "dataset_to_index", "data/chunk_index", "data/file_index"];
-    let eschema = Arc::new(Schema::new(names.iter().map(|n| Field::new(*n, DataType::Int64, false)).collect::<Vec<_>>()));
+    let names = [
+        "episode_index",
+        "length",
+        "dataset_from_index",
+        "dataset_to_index",
+        "data/chunk_index",
+        "data/file_index",
+    ];
+    let eschema = Arc::new(Schema::new(
+        names
+            .iter()
+            .map(|n| Field::new(*n, DataType::Int64, false))
+            .collect::<Vec<_>>(),
+    ));
     let mut ecols: Vec<Int64Builder> = names.iter().map(|_| Int64Builder::new()).collect();
     for (idx, len, from, to, _) in &ep_rows {
         for (b, v) in ecols.iter_mut().zip([*idx, *len, *from, *to, 0, 0]) {
@@ -528,7 +607,13 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
     }
     write_parquet(
         &root.join("meta/episodes/chunk-000/file-000.parquet"),
-        RecordBatch::try_new(eschema, ecols.into_iter().map(|mut b| Arc::new(b.finish()) as ArrayRef).collect())?,
+        RecordBatch::try_new(
+            eschema,
+            ecols
+                .into_iter()
+                .map(|mut b| Arc::new(b.finish()) as ArrayRef)
+                .collect(),
+        )?,
     )?;
 
     let mut features = serde_json::Map::new();
@@ -536,11 +621,23 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
         let im = &first.images[0][c];
         features.insert(c.clone(), json!({"dtype": "image", "shape": [im.height(), im.width(), 3], "names": ["height", "width", "channels"]}));
     }
-    features.insert("observation.state".into(), json!({"dtype": "float32", "shape": [sd], "names": null}));
-    features.insert("action".into(), json!({"dtype": "float32", "shape": [ad], "names": null}));
-    features.insert("timestamp".into(), json!({"dtype": "float32", "shape": [1], "names": null}));
+    features.insert(
+        "observation.state".into(),
+        json!({"dtype": "float32", "shape": [sd], "names": null}),
+    );
+    features.insert(
+        "action".into(),
+        json!({"dtype": "float32", "shape": [ad], "names": null}),
+    );
+    features.insert(
+        "timestamp".into(),
+        json!({"dtype": "float32", "shape": [1], "names": null}),
+    );
     for n in ["frame_index", "episode_index", "index", "task_index"] {
-        features.insert(n.into(), json!({"dtype": "int64", "shape": [1], "names": null}));
+        features.insert(
+            n.into(),
+            json!({"dtype": "int64", "shape": [1], "names": null}),
+        );
     }
     let info = json!({
         "codebase_version": "v3.0",
@@ -557,7 +654,10 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
         "video_path": null,
         "features": features,
     });
-    std::fs::write(root.join("meta/info.json"), serde_json::to_string_pretty(&info)? + "\n")?;
+    std::fs::write(
+        root.join("meta/info.json"),
+        serde_json::to_string_pretty(&info)? + "\n",
+    )?;
     Ok(())
 }
 

@@ -97,12 +97,12 @@ mod tests {
         let target = Tensor::new(&[[[1f32], [1.0]], [[-2.0], [0.0]]], &dev).unwrap();
         let cands = Tensor::new(
             &[
-                [[0f32], [0.0]],   // dist 2
-                [[1.1], [0.9]],    // dist 0.02 <- nearest for sample 0
-                [[5.0], [5.0]],    // far
-                [[-2.0], [3.0]],   // dist 9
-                [[0.0], [0.0]],    // dist 4
-                [[-2.5], [0.5]],   // dist 0.5 <- nearest for sample 1
+                [[0f32], [0.0]], // dist 2
+                [[1.1], [0.9]],  // dist 0.02 <- nearest for sample 0
+                [[5.0], [5.0]],  // far
+                [[-2.0], [3.0]], // dist 9
+                [[0.0], [0.0]],  // dist 4
+                [[-2.5], [0.5]], // dist 0.5 <- nearest for sample 1
             ],
             &dev,
         )

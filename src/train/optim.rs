@@ -129,7 +129,11 @@ pub fn grad_norm(grads: &GradStore, vars: &[(String, Var)]) -> Result<f64> {
     let mut sq = 0f64;
     for (_, v) in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            sq += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()?;
         }
     }
     Ok(sq.sqrt())
@@ -206,8 +210,16 @@ mod tests {
         };
         let mut opt = AdamW::new(vec![("w".into(), w.clone())], cfg).unwrap();
         opt.step(&grads, 0.1, 1.0).unwrap();
-        let got = w.as_tensor().to_dtype(DType::F32).unwrap().to_vec1::<f32>().unwrap();
-        assert!((got[0] - 0.9).abs() < 1e-5 && (got[1] + 0.9).abs() < 1e-5, "{got:?}");
+        let got = w
+            .as_tensor()
+            .to_dtype(DType::F32)
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(
+            (got[0] - 0.9).abs() < 1e-5 && (got[1] + 0.9).abs() < 1e-5,
+            "{got:?}"
+        );
         assert_eq!(opt.t, 1);
     }
 }

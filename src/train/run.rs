@@ -50,7 +50,12 @@ fn save(tr: &Trainer, opts: &RunOptions) -> Result<()> {
 }
 
 /// Train to `tc.steps` on `data` (resuming from `opts.out/state` when asked and present).
-pub fn run(cfg: &Pi05Config, tc: TrainConfig, data: &[Sample], opts: &RunOptions) -> Result<RunSummary> {
+pub fn run(
+    cfg: &Pi05Config,
+    tc: TrainConfig,
+    data: &[Sample],
+    opts: &RunOptions,
+) -> Result<RunSummary> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
     let dev = Device::Cpu;
@@ -74,8 +79,10 @@ pub fn run(cfg: &Pi05Config, tc: TrainConfig, data: &[Sample], opts: &RunOptions
         },
     );
     pb.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]")
-            .expect("static template"),
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} {msg} [{elapsed_precise}<{eta_precise}]",
+        )
+        .expect("static template"),
     );
     pb.set_position(tr.step);
     let t0 = Instant::now();
@@ -88,7 +95,11 @@ pub fn run(cfg: &Pi05Config, tc: TrainConfig, data: &[Sample], opts: &RunOptions
             first = s.loss;
         }
         last = s.loss;
-        ema_loss = if ema_loss.is_nan() { s.loss } else { 0.95 * ema_loss + 0.05 * s.loss };
+        ema_loss = if ema_loss.is_nan() {
+            s.loss
+        } else {
+            0.95 * ema_loss + 0.05 * s.loss
+        };
         let rate = (tr.step - start_step) as f64 / t0.elapsed().as_secs_f64().max(1e-9);
         pb.set_position(tr.step);
         pb.set_message(format!("loss {ema_loss:.4} {rate:.1} steps/s"));

@@ -16,6 +16,9 @@ use crate::preprocess::prompt::{self, PromptFormat};
 use crate::preprocess::robot::MODEL_SLOTS;
 use crate::preprocess::tokenizer::PromptTokenizer;
 
+/// CHW [-1, 1] pixels per model camera slot; `None` for an absent camera.
+pub type SlotImages = Vec<Option<Vec<f32>>>;
+
 #[derive(Clone, Debug)]
 pub struct Sample {
     /// CHW [-1, 1] pixels per model camera slot (`MODEL_SLOTS` order); `None` when absent.
@@ -56,9 +59,7 @@ impl SampleEncoder {
             .map_err(|e| anyhow::anyhow!("tokenizer {}: {e}", tok_path.display()))?;
         let (stats, src) = NormStats::load_dir_with_source(dir)
             .map_err(|e| anyhow::anyhow!("norm stats in {}: {e}", dir.display()))?
-            .with_context(|| {
-                format!("{} has no norm stats; training needs them", dir.display())
-            })?;
+            .with_context(|| format!("{} has no norm stats; training needs them", dir.display()))?;
         Ok(Self {
             cfg,
             tokenizer,
@@ -79,10 +80,13 @@ impl SampleEncoder {
         images: &BTreeMap<String, RgbImage>,
         state: &[f32],
         task: &str,
-    ) -> Result<(Vec<Option<Vec<f32>>>, Vec<u32>)> {
+    ) -> Result<(SlotImages, Vec<u32>)> {
         for k in images.keys() {
             if !MODEL_SLOTS.contains(&k.as_str()) {
-                bail!("unknown camera slot `{k}` (slots: {})", MODEL_SLOTS.join(", "));
+                bail!(
+                    "unknown camera slot `{k}` (slots: {})",
+                    MODEL_SLOTS.join(", ")
+                );
             }
         }
         let s = self.cfg.vision.image_size as u32;
@@ -114,7 +118,10 @@ impl SampleEncoder {
     pub fn encode_actions(&self, actions: &[Vec<f32>]) -> Result<Vec<f32>> {
         let (h, d) = (self.cfg.action_horizon, self.cfg.action_dim);
         if actions.len() != h {
-            bail!("action chunk has {} rows, the model's horizon is {h}", actions.len());
+            bail!(
+                "action chunk has {} rows, the model's horizon is {h}",
+                actions.len()
+            );
         }
         let mut out = vec![0f32; h * d];
         for (r, row) in actions.iter().enumerate() {

@@ -227,7 +227,11 @@ impl Trainer {
         let mut a = Vec::with_capacity(batch.len() * h * d);
         for s in batch {
             if s.actions.len() != h * d {
-                bail!("sample has {} action values, expected {}", s.actions.len(), h * d);
+                bail!(
+                    "sample has {} action values, expected {}",
+                    s.actions.len(),
+                    h * d
+                );
             }
             a.extend_from_slice(&s.actions);
         }
@@ -268,7 +272,9 @@ impl Trainer {
     /// The generator `G(prefix, z)` for `rows_per_obs` noise rows per observation.
     pub fn generate(&self, cache: &PrefixCache, z: &Tensor, rows_per_obs: usize) -> Result<Tensor> {
         let ctx = self.expert.suffix_context(cache, rows_per_obs)?;
-        let v = self.expert.velocity(&ctx, z, &self.expert.condition(&[1.0])?)?;
+        let v = self
+            .expert
+            .velocity(&ctx, z, &self.expert.condition(&[1.0])?)?;
         Ok(loss::generator_output(z, v, self.tc.output)?)
     }
 
@@ -286,7 +292,11 @@ impl Trainer {
             let cands = self.generate(&cache, &z, m)?.detach();
             let dist = loss::candidate_distances(&cands, &target, m)?;
             let w = loss::assign_nearest(&dist, self.tc.epsilon);
-            let idx: Vec<u32> = w.iter().enumerate().map(|(i, &j)| (i * m + j) as u32).collect();
+            let idx: Vec<u32> = w
+                .iter()
+                .enumerate()
+                .map(|(i, &j)| (i * m + j) as u32)
+                .collect();
             let idx = Tensor::from_vec(idx, b, &self.dev)?;
             (z.index_select(&idx, 0)?, w)
         };
@@ -350,7 +360,9 @@ impl Trainer {
         let cache = self.prefix(batch)?;
         let ctx = self.expert.suffix_context(&cache, 1)?;
         let (x_t, u) = loss::flow_point(&noise, &target, &t)?;
-        let v = self.expert.velocity(&ctx, &x_t, &self.expert.condition(&t)?)?;
+        let v = self
+            .expert
+            .velocity(&ctx, &x_t, &self.expert.condition(&t)?)?;
         Ok(loss::mse(&v, &u)?)
     }
 
@@ -375,7 +387,8 @@ impl Trainer {
         let norm = optim::grad_norm(&grads, self.opt.vars())?;
         let tc = &self.tc;
         let lr = optim::lr_at(self.step, tc.lr, tc.warmup, tc.steps, tc.final_lr_frac);
-        self.opt.step(&grads, lr, optim::clip_scale(norm, tc.clip))?;
+        self.opt
+            .step(&grads, lr, optim::clip_scale(norm, tc.clip))?;
         if let Some(e) = &mut self.ema {
             e.update(self.opt.vars())?;
         }
@@ -406,8 +419,10 @@ impl Trainer {
 
     /// The head's published weights alone (pi0.5 names: a server cimle/flow head file).
     pub fn head_tensors(&self) -> HashMap<String, Tensor> {
-        let head: std::collections::HashSet<String> =
-            part_names(&self.cfg, Part::Head).into_iter().map(|(n, _)| n).collect();
+        let head: std::collections::HashSet<String> = part_names(&self.cfg, Part::Head)
+            .into_iter()
+            .map(|(n, _)| n)
+            .collect();
         self.published()
             .into_iter()
             .filter(|(n, _)| head.contains(n))

@@ -59,7 +59,9 @@ pub fn sample_chunks(
     )?;
     let ctx = head.expert().suffix_context(&prefix.cache, n)?;
     let mut rng = StdRng::seed_from_u64(seed);
-    let z: Vec<f32> = (0..n * h * d).map(|_| StandardNormal.sample(&mut rng)).collect();
+    let z: Vec<f32> = (0..n * h * d)
+        .map(|_| StandardNormal.sample(&mut rng))
+        .collect();
     let z = Tensor::from_vec(z, (n, h, d), &Device::Cpu)?;
     let a = head.sample(&ctx, &z, None)?.to_dtype(DType::F32)?;
     let mut flat = a.flatten_all()?.to_vec1::<f32>()?;
@@ -98,7 +100,10 @@ pub fn mode_metrics(chunks: &[(Chunk, [f32; 2])], r: f32) -> SampleMetrics {
         valid_fraction: valid as f64 / n,
         left: left as f64 / n,
         right: right as f64 / n,
-        modes_covered: [left, right].iter().filter(|&&k| k as f64 >= 0.01 * n).count(),
+        modes_covered: [left, right]
+            .iter()
+            .filter(|&&k| k as f64 >= 0.01 * n)
+            .count(),
         balance_tv: tv,
     }
 }
@@ -141,7 +146,9 @@ pub fn closed_loop(
     seed: u64,
 ) -> Result<ClosedLoop> {
     let mut rng = StdRng::seed_from_u64(seed);
-    let mut sims: Vec<Sim> = (0..episodes).map(|_| Sim::new(task::random_start(&mut rng))).collect();
+    let mut sims: Vec<Sim> = (0..episodes)
+        .map(|_| Sim::new(task::random_start(&mut rng)))
+        .collect();
     let mut steps = 0;
     let mut query = 0u64;
     while steps < max_steps {
@@ -155,7 +162,9 @@ pub fn closed_loop(
                 let params = InferParams {
                     head: Some(head.to_string()),
                     flow_steps: None,
-                    noise: NoiseSource::Seed(seed.wrapping_mul(1_000_003) + query * 10_007 + i as u64),
+                    noise: NoiseSource::Seed(
+                        seed.wrapping_mul(1_000_003) + query * 10_007 + i as u64,
+                    ),
                 };
                 engine
                     .prepare(&observation(sims[i].pos), &params)
@@ -179,13 +188,21 @@ pub fn closed_loop(
     let succ: Vec<&Sim> = sims.iter().filter(|s| s.success()).collect();
     let right = succ
         .iter()
-        .filter(|s| s.path.iter().any(|p| p[0] > task::OBSTACLE[0] + task::OBSTACLE_R))
+        .filter(|s| {
+            s.path
+                .iter()
+                .any(|p| p[0] > task::OBSTACLE[0] + task::OBSTACLE_R)
+        })
         .count();
     Ok(ClosedLoop {
         episodes,
         success: succ.len() as f64 / n,
         collision: sims.iter().filter(|s| s.collided).count() as f64 / n,
-        right_share: if succ.is_empty() { 0.0 } else { right as f64 / succ.len() as f64 },
+        right_share: if succ.is_empty() {
+            0.0
+        } else {
+            right as f64 / succ.len() as f64
+        },
         paths: sims.into_iter().map(|s| s.path).collect(),
     })
 }
@@ -200,7 +217,9 @@ pub fn frequency(engine: &Engine, head: &str, iters: usize) -> Result<f64> {
             flow_steps: None,
             noise: NoiseSource::Seed(k),
         };
-        let req = engine.prepare(&obs, &p).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let req = engine
+            .prepare(&obs, &p)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         for r in engine.infer_batch(vec![req]) {
             r.map_err(|e| anyhow::anyhow!("{e}"))?;
         }

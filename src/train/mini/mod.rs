@@ -14,7 +14,9 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 
 use super::lerobot::{write_dataset, Episode};
-use crate::engine::{CheckpointConfig, CimleHeadConfig, FlowHeadConfig, HeadsConfig, ModelSpec, PromptStyle};
+use crate::engine::{
+    CheckpointConfig, CimleHeadConfig, FlowHeadConfig, HeadsConfig, ModelSpec, PromptStyle,
+};
 use crate::model::config::{GemmaConfig, Pi05Config, SiglipConfig};
 use crate::preprocess::norm_stats::{NormStats, Stats};
 use crate::preprocess::tokenizer::build_demo_tokenizer;

@@ -8,6 +8,9 @@ use image::{Rgb, RgbImage};
 use super::task;
 
 const PANEL: u32 = 220;
+
+/// One panel: sampled chunks and closed-loop paths, each a list of waypoints.
+pub type Panel = (Vec<Vec<[f32; 2]>>, Vec<Vec<[f32; 2]>>);
 const GAP: u32 = 6;
 
 fn to_px(p: [f32; 2]) -> (f32, f32) {
@@ -19,8 +22,8 @@ fn blend(im: &mut RgbImage, x: i64, y: i64, ox: u32, col: [u8; 3], a: f32) {
         return;
     }
     let p = im.get_pixel_mut(ox + x as u32, y as u32);
-    for i in 0..3 {
-        p.0[i] = (p.0[i] as f32 * (1.0 - a) + col[i] as f32 * a) as u8;
+    for (c, &k) in p.0.iter_mut().zip(&col) {
+        *c = (*c as f32 * (1.0 - a) + k as f32 * a) as u8;
     }
 }
 
@@ -30,7 +33,14 @@ fn line(im: &mut RgbImage, ox: u32, a: [f32; 2], b: [f32; 2], col: [u8; 3], alph
     let n = ((x1 - x0).abs().max((y1 - y0).abs()).ceil() as usize).max(1);
     for i in 0..=n {
         let t = i as f32 / n as f32;
-        blend(im, (x0 + t * (x1 - x0)) as i64, (y0 + t * (y1 - y0)) as i64, ox, col, alpha);
+        blend(
+            im,
+            (x0 + t * (x1 - x0)) as i64,
+            (y0 + t * (y1 - y0)) as i64,
+            ox,
+            col,
+            alpha,
+        );
     }
 }
 
@@ -49,13 +59,13 @@ fn disc(im: &mut RgbImage, ox: u32, c: [f32; 2], r: f32, col: [u8; 3]) {
 
 /// One panel per head: its sampled chunks from `start` (blue) and its closed-loop paths (grey),
 /// over the obstacle (red) and goal (green).
-pub fn trajectories(
-    path: &Path,
-    panels: &[(Vec<Vec<[f32; 2]>>, Vec<Vec<[f32; 2]>>)],
-    start: [f32; 2],
-) -> Result<()> {
+pub fn trajectories(path: &Path, panels: &[Panel], start: [f32; 2]) -> Result<()> {
     let n = panels.len() as u32;
-    let mut im = RgbImage::from_pixel(n * PANEL + (n.saturating_sub(1)) * GAP, PANEL, Rgb([255, 255, 255]));
+    let mut im = RgbImage::from_pixel(
+        n * PANEL + (n.saturating_sub(1)) * GAP,
+        PANEL,
+        Rgb([255, 255, 255]),
+    );
     for (k, (chunks, paths)) in panels.iter().enumerate() {
         let ox = k as u32 * (PANEL + GAP);
         for y in 0..PANEL {

@@ -61,7 +61,11 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
     let model = o.work.join("model");
     std::fs::create_dir_all(&model)?;
     std::fs::create_dir_all(&o.docs)?;
-    eprintln!("[1/5] dataset: {} demonstrations -> {}", o.episodes, ds.display());
+    eprintln!(
+        "[1/5] dataset: {} demonstrations -> {}",
+        o.episodes,
+        ds.display()
+    );
     if ds.exists() {
         std::fs::remove_dir_all(&ds)?;
     }
@@ -70,7 +74,10 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
     let (_, samples) = run::load_samples(&base, &ds, &[])?;
     eprintln!("      {} training frames", samples.len());
 
-    eprintln!("[2/5] backbone: flow matching with the backbone trained ({} steps)", o.backbone_steps);
+    eprintln!(
+        "[2/5] backbone: flow matching with the backbone trained ({} steps)",
+        o.backbone_steps
+    );
     let pre = o.work.join("pretrain");
     let t0 = Instant::now();
     let tc = TrainConfig {
@@ -99,13 +106,19 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
         },
     )?;
     let pretrain_s = t0.elapsed().as_secs_f64();
-    eprintln!("      loss {:.4} -> {:.4}, {:.1} steps/s", s.first_loss, s.last_loss, s.steps_per_s);
+    eprintln!(
+        "      loss {:.4} -> {:.4}, {:.1} steps/s",
+        s.first_loss, s.last_loss, s.steps_per_s
+    );
     for f in ["tokenizer.json", "norm_stats.json"] {
         copy(&base.join(f), &model.join(f))?;
     }
     copy(&pre.join(MODEL_FILE), &model.join(MODEL_FILE))?;
 
-    eprintln!("[3/5] heads on the frozen backbone ({} steps each)", o.head_steps);
+    eprintln!(
+        "[3/5] heads on the frozen backbone ({} steps each)",
+        o.head_steps
+    );
     let heads: [(&str, Objective, usize); 4] = [
         ("flow", Objective::Flow, 1),
         ("l2", Objective::Cimle, 1),
@@ -147,14 +160,25 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
             "      {name}: loss {:.4} -> {:.4}, {:.1} steps/s",
             s.first_loss, s.last_loss, s.steps_per_s
         );
-        trained.push((name.to_string(), file, t0.elapsed().as_secs_f64(), s.last_loss));
+        trained.push((
+            name.to_string(),
+            file,
+            t0.elapsed().as_secs_f64(),
+            s.last_loss,
+        ));
     }
-    write_config(&model, Some("flow.safetensors"), Some("cimle_m2.safetensors"))?;
+    write_config(
+        &model,
+        Some("flow.safetensors"),
+        Some("cimle_m2.safetensors"),
+    )?;
 
     eprintln!("[4/5] evaluation");
     let enc = crate::train::sample::SampleEncoder::from_checkpoint(&model)?;
     let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(7);
-    let starts: Vec<[f32; 2]> = (0..o.observations).map(|_| task::random_start(&mut rng)).collect();
+    let starts: Vec<[f32; 2]> = (0..o.observations)
+        .map(|_| task::random_start(&mut rng))
+        .collect();
     let plot_start = [0.5, 0.1];
     let mut results = Vec::new();
     let mut panels = Vec::new();
@@ -162,7 +186,11 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
         let head_path = model.join(file);
         let is_flow = name == "flow";
         let engine = eval::engine_with(&model, (!is_flow).then_some(head_path.as_path()))?;
-        let expert = Checkpoint::open(&head_path, &cfg, Some(Part::Head))?.expert(&cfg, DType::F32, &Device::Cpu)?;
+        let expert = Checkpoint::open(&head_path, &cfg, Some(Part::Head))?.expert(
+            &cfg,
+            DType::F32,
+            &Device::Cpu,
+        )?;
         let head: Box<dyn ActionHead> = if is_flow {
             Box::new(FlowHead::new("flow", expert, 10, 50)?)
         } else {
@@ -170,7 +198,14 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
         };
         let mut all = Vec::new();
         for (k, st) in starts.iter().enumerate() {
-            for c in eval::sample_chunks(engine.backbone(), head.as_ref(), &enc, *st, o.samples, 1000 + k as u64)? {
+            for c in eval::sample_chunks(
+                engine.backbone(),
+                head.as_ref(),
+                &enc,
+                *st,
+                o.samples,
+                1000 + k as u64,
+            )? {
                 all.push((c, *st));
             }
         }
@@ -182,8 +217,12 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
             "      {name}: valid {:.3}, left {:.3} right {:.3}, success {:.3}, {:.0} Hz",
             metrics.valid_fraction, metrics.left, metrics.right, cl.success, hz
         );
-        let plot_chunks = eval::sample_chunks(engine.backbone(), head.as_ref(), &enc, plot_start, 100, 5)?;
-        panels.push((plot_chunks, cl.paths.iter().take(30).cloned().collect::<Vec<_>>()));
+        let plot_chunks =
+            eval::sample_chunks(engine.backbone(), head.as_ref(), &enc, plot_start, 100, 5)?;
+        panels.push((
+            plot_chunks,
+            cl.paths.iter().take(30).cloned().collect::<Vec<_>>(),
+        ));
         results.push(HeadResult {
             name: name.clone(),
             file: file.clone(),
@@ -207,12 +246,25 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
         "heads": results,
         "total_s": t_all.elapsed().as_secs_f64(),
     });
-    std::fs::write(o.docs.join("mini-task.json"), serde_json::to_string_pretty(&json)? + "\n")?;
-    std::fs::write(o.docs.join("mini-task.md"), report(o, &results, pretrain_s, t_all.elapsed().as_secs_f64()))?;
+    std::fs::write(
+        o.docs.join("mini-task.json"),
+        serde_json::to_string_pretty(&json)? + "\n",
+    )?;
+    std::fs::write(
+        o.docs.join("mini-task.md"),
+        report(o, &results, pretrain_s, t_all.elapsed().as_secs_f64()),
+    )?;
 
     if let Some(dst) = &o.default_model {
         std::fs::create_dir_all(dst)?;
-        for f in ["config.json", "model.safetensors", "flow.safetensors", "cimle_m2.safetensors", "tokenizer.json", "norm_stats.json"] {
+        for f in [
+            "config.json",
+            "model.safetensors",
+            "flow.safetensors",
+            "cimle_m2.safetensors",
+            "tokenizer.json",
+            "norm_stats.json",
+        ] {
             copy(&model.join(f), &dst.join(f))?;
         }
         eprintln!("      default model -> {}", dst.display());
@@ -222,8 +274,12 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
 
 fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> String {
     let mut s = String::new();
-    s.push_str("# Miniature of the paper's ablation (point robot, obstacle passed left or right)\n\n");
-    s.push_str("Generated by `imle-vla mini-task reproduce --out docs/` (do not edit by hand).\n\n");
+    s.push_str(
+        "# Miniature of the paper's ablation (point robot, obstacle passed left or right)\n\n",
+    );
+    s.push_str(
+        "Generated by `imle-vla mini-task reproduce --out docs/` (do not edit by hand).\n\n",
+    );
     s.push_str(&format!(
         "Task: {} demonstrations, 50/50 left/right around an obstacle, chunk H = 16 absolute \
          waypoints, 32x32 camera image + state in the prompt. Model: pi0.5 architecture \
@@ -234,24 +290,43 @@ fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> 
          mode < {:.2} (3 sigma of the demonstrations' spread). Closed loop: {} episodes through \
          the engine, 8 of 16 actions executed per query. Frequency: engine requests/s at batch \
          1 on this machine's CPU. Total run {:.0} s.\n\n",
-        o.episodes, o.backbone_steps, pretrain_s, o.head_steps, o.batch_size, o.observations,
-        o.samples, VALID_RADIUS, o.closed_loop_episodes, total_s
+        o.episodes,
+        o.backbone_steps,
+        pretrain_s,
+        o.head_steps,
+        o.batch_size,
+        o.observations,
+        o.samples,
+        VALID_RADIUS,
+        o.closed_loop_episodes,
+        total_s
     ));
     s.push_str("| head | valid fraction | left / right (all samples) | modes covered | balance (TV) | closed-loop success | collisions | inference Hz | train s | final loss |\n");
     s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
     for h in r {
         s.push_str(&format!(
             "| {} | {:.3} | {:.3} / {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.0} | {:.0} | {:.4} |\n",
-            h.name, h.metrics.valid_fraction, h.metrics.left, h.metrics.right,
-            h.metrics.modes_covered, h.metrics.balance_tv, h.closed_loop.success,
-            h.closed_loop.collision, h.hz, h.train_s, h.final_loss
+            h.name,
+            h.metrics.valid_fraction,
+            h.metrics.left,
+            h.metrics.right,
+            h.metrics.modes_covered,
+            h.metrics.balance_tv,
+            h.closed_loop.success,
+            h.closed_loop.collision,
+            h.hz,
+            h.train_s,
+            h.final_loss
         ));
     }
     s.push_str("\n![sampled trajectories](mini-task.png)\n\n");
     s.push_str(&format!(
         "Panels left to right: {}. Blue: 100 sampled chunks from the start (0.5, 0.1); grey: \
          30 closed-loop episodes; red: obstacle; green: goal.\n",
-        r.iter().map(|h| h.name.as_str()).collect::<Vec<_>>().join(", ")
+        r.iter()
+            .map(|h| h.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
     ));
     s
 }

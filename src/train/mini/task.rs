@@ -79,7 +79,10 @@ fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
 
 /// Largest per-waypoint distance between two chunks.
 pub fn max_deviation(a: &[[f32; 2]], b: &[[f32; 2]]) -> f32 {
-    a.iter().zip(b).map(|(p, q)| dist(*p, *q)).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| dist(*p, *q))
+        .fold(0.0, f32::max)
 }
 
 /// Render the scene as the robot's camera sees it (y up, so row 0 is y = 1).
