@@ -395,3 +395,49 @@ fn a_trained_head_file_serves_as_the_cimle_head() {
         "the trained head file was not used"
     );
 }
+
+#[test]
+fn the_default_model_loads_and_answers_with_both_heads() {
+    let dir = imle_vla::engine::default_model_dir();
+    let e = Engine::load(
+        &dir,
+        EngineOptions {
+            force_cpu: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(e.metadata().default_head, "cimle");
+    let mut obs = e.example_observation();
+    obs.state = vec![0.5, 0.1];
+    obs.images.insert(
+        "base_0_rgb".into(),
+        imle_vla::engine::ImageData::Raw {
+            height: 32,
+            width: 32,
+            data: mini::task::render([0.5, 0.1]).into_raw(),
+        },
+    );
+    obs.prompt = mini::task::TASK.into();
+    for head in ["cimle", "flow"] {
+        let p = InferParams {
+            head: Some(head.into()),
+            noise: NoiseSource::Seed(1),
+            ..Default::default()
+        };
+        let r = e
+            .infer_batch(vec![e.prepare(&obs, &p).unwrap()])
+            .pop()
+            .unwrap()
+            .unwrap();
+        assert_eq!((r.horizon, r.action_dim), (16, 2));
+        // Actions are positions in the unit square (unnormalised with the shipped stats).
+        assert!(
+            r.actions
+                .iter()
+                .all(|x| x.is_finite() && (-0.5..1.5).contains(x)),
+            "{head}: {:?}",
+            r.actions
+        );
+    }
+}

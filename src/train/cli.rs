@@ -168,7 +168,7 @@ pub enum MiniTaskCommand {
         work: PathBuf,
         #[arg(long, default_value_t = 200)]
         episodes: usize,
-        #[arg(long, default_value_t = 1500)]
+        #[arg(long, default_value_t = 2000)]
         backbone_steps: u64,
         #[arg(long, default_value_t = 800)]
         head_steps: u64,
