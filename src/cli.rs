@@ -41,6 +41,10 @@ pub enum Command {
     BenchServe(BenchServeArgs),
     /// Write the built-in demo checkpoint to DIR.
     InitDemo { dir: PathBuf },
+    /// Train an action head (cIMLE or flow) on a LeRobot v3 dataset.
+    Train(imle_vla::train::cli::TrainArgs),
+    /// The miniature experiment: dataset, training of every head, evaluation.
+    MiniTask(imle_vla::train::cli::MiniTaskArgs),
     /// Benchmark backbone, flow-10 and cIMLE on one model (a preset name or a checkpoint dir).
     Bench {
         #[arg(long, default_value = "small-droid")]

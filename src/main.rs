@@ -161,12 +161,19 @@ fn main() -> anyhow::Result<()> {
     drop_empty_env();
     let cli = Cli::parse();
     init_logs(cli.log_format);
+    // Training is plain blocking work: no async runtime around it.
+    let command = match cli.command {
+        Command::Train(a) => return imle_vla::train::cli::train(a),
+        Command::MiniTask(a) => return imle_vla::train::cli::mini_task(a),
+        other => other,
+    };
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_name("imle-io")
         .build()?;
     runtime.block_on(async {
-        match cli.command {
+        match command {
+            Command::Train(_) | Command::MiniTask(_) => unreachable!("handled above"),
             Command::Serve(args) => serve_cmd(args).await,
             Command::BenchServe(args) => bench_serve_cmd(args).await,
             Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
