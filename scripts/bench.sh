@@ -19,5 +19,5 @@ mkl=target/mkl/release/imle-vla
   echo "## server, small-droid"
   $bin bench-serve --model small-droid --robots 1,8 --seconds 8
   echo "## server, tiny"
-  $bin bench-serve --model tiny --robots 1,4,8,16 --seconds 5
+  $bin bench-serve --model tiny --robots 1,8 --seconds 5
 } 2>&1 | tee "$out"
