@@ -5,30 +5,13 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
+mod common_fixture;
+use common_fixture::{fixture, max_abs};
+
 use candle_core::{DType, Device, IndexOp, Tensor};
 use imle_vla::model::pi05::{joint_forward, JointInputs};
 use imle_vla::model::weights::Checkpoint;
 use imle_vla::model::{Pi05Config, PrefixInputs};
-
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/pi05-tiny")
-        .join(name)
-}
-
-fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-}
 
 struct Fx {
     t: HashMap<String, Tensor>,

@@ -7,7 +7,6 @@
 //! transcendental functions (RoPE tables, exp, tanh), which are ~1e-6 here.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use imle_vla::model::heads::{ActionHead, CimleHead, CimleOutput, FlowHead};
@@ -15,36 +14,19 @@ use imle_vla::model::pi05::{joint_forward, JointInputs};
 use imle_vla::model::weights::Checkpoint;
 use imle_vla::model::{Pi05Config, PrefixInputs};
 
-const TOL: f32 = 1e-4;
+mod common_fixture;
+use common_fixture::fixture;
 
-fn fixture(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/fixtures/pi05-tiny")
-        .join(name)
-}
+const TOL: f32 = 1e-4;
 
 fn load(name: &str) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(fixture(name), &Device::Cpu).unwrap()
 }
 
 fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-    let r = max_abs_inner(a, b);
+    let r = common_fixture::max_abs(a, b);
     eprintln!("max abs diff {r:e} over {:?}", a.dims());
     r
-}
-
-fn max_abs_inner(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims(), "shapes differ");
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 struct Inputs {

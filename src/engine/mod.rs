@@ -458,10 +458,11 @@ impl Engine {
             }
             start += len;
         }
-        Ok(out
-            .into_iter()
-            .map(|r| r.expect("every row assigned"))
-            .collect())
+        // Every row belongs to exactly one (head, steps) group; a gap would be an engine bug,
+        // reported as an error rather than a panic on the model thread.
+        out.into_iter()
+            .map(|r| r.ok_or_else(|| anyhow::anyhow!("a batch row was left without a result")))
+            .collect()
     }
 
     /// A valid observation for this model (grey images on the required cameras, zero state).

@@ -43,7 +43,9 @@ impl Linear {
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
-        let in_dim = *dims.last().expect("linear input has at least one dim");
+        let Some(&in_dim) = dims.last() else {
+            candle_core::bail!("linear layer needs an input with at least one dimension");
+        };
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
         let mut y = x2.matmul(&self.weight.t()?)?;
