@@ -26,9 +26,9 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 COPY --from=build /out/imle-vla /usr/local/bin/imle-vla
 COPY deploy/docker-entrypoint.sh /usr/local/bin/docker-entrypoint.sh
-# The built-in default model, written by the binary itself, so the image serves out of the box.
+# The built-in default model (the trained miniature), written by the binary itself, so the image serves out of the box.
 # Mount a real checkpoint under /checkpoints and point IMLE_VLA_CHECKPOINT at it to replace it.
-RUN imle-vla init-demo /models/default \
+RUN imle-vla export-default /models/default \
  && chmod -R a+rX /models \
  && useradd --system --uid 10001 --user-group --home-dir /nonexistent --shell /usr/sbin/nologin imle \
  && install -d -o imle -g imle /checkpoints

@@ -152,6 +152,13 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             m.backbone.prefix(&inp, false)?;
             Ok(())
         })?;
+        // The engine's default on the CPU: the batch's prefix in passes of at most this many
+        // valid positions (a separate figure, so one pass and grouped compare in one run).
+        let group = crate::engine::DEFAULT_PREFIX_GROUP_TOKENS;
+        let (gr_med, gr_p99) = time(opts, || {
+            m.backbone.prefix_grouped(&inp, group)?;
+            Ok(())
+        })?;
         let prefix = m.backbone.prefix(&inp, false)?;
         let ctx = m.flow.expert().suffix_context(&prefix.cache, 1)?;
         let cond = m.flow.expert().condition(&[1.0])?;
@@ -189,6 +196,13 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             bb_med * 1e3,
             bb_p99 * 1e3,
             1.0 / bb_med
+        );
+        println!(
+            "bench config={} batch={b} head=backbone_grouped{group} median_ms={:.3} p99_ms={:.3} hz={:.3}",
+            m.name,
+            gr_med * 1e3,
+            gr_p99 * 1e3,
+            1.0 / gr_med
         );
         println!(
             "bench config={} batch={b} head=expert_step median_ms={:.3}",

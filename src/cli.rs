@@ -39,8 +39,10 @@ pub enum Command {
     Serve(ServeArgs),
     /// Load benchmark: 1/4/8/16 robots over loopback gRPC, batching on and off.
     BenchServe(BenchServeArgs),
-    /// Write the built-in demo checkpoint to DIR.
+    /// Write the DROID-shaped demo checkpoint (deterministic random weights) to DIR.
     InitDemo { dir: PathBuf },
+    /// Write the built-in default model (the trained miniature, robot `point2d`) to DIR.
+    ExportDefault { dir: PathBuf },
     /// Train an action head (cIMLE or flow) on a LeRobot v3 dataset.
     Train(imle_vla::train::cli::TrainArgs),
     /// The miniature experiment: dataset, training of every head, evaluation.
@@ -82,6 +84,10 @@ pub struct ServeArgs {
     /// Run on the CPU even in a CUDA build.
     #[arg(long, env = "IMLE_VLA_CPU")]
     pub cpu: bool,
+    /// Most valid prefix positions per backbone pass; bigger batches run their prefix in
+    /// several passes (0: always one) [default: 1024 on the CPU, one pass on a GPU].
+    #[arg(long, env = "IMLE_VLA_PREFIX_GROUP_TOKENS")]
+    pub prefix_group_tokens: Option<usize>,
     /// Address to listen on [default: 0.0.0.0].
     #[arg(long, env = "IMLE_VLA_HOST")]
     pub host: Option<IpAddr>,
@@ -151,6 +157,7 @@ pub struct FileConfig {
     pub max_queue_delay_us: Option<u64>,
     pub queue_capacity: Option<usize>,
     pub model_threads: Option<usize>,
+    pub prefix_group_tokens: Option<usize>,
     pub max_message_bytes: Option<usize>,
     pub api_key: Option<String>,
     pub api_key_file: Option<PathBuf>,
@@ -265,6 +272,7 @@ impl ServeArgs {
                 robot: self.robot.or(file.robot),
                 tokenizer: self.tokenizer.or(file.tokenizer),
                 force_cpu: self.cpu || file.cpu.unwrap_or(false),
+                prefix_group_tokens: self.prefix_group_tokens.or(file.prefix_group_tokens),
             },
             config,
         })
@@ -273,9 +281,9 @@ impl ServeArgs {
 
 #[derive(Debug, Args)]
 pub struct BenchServeArgs {
-    /// What to serve: `demo` (the built-in model), a size preset with random weights (`tiny`,
+    /// What to serve: `builtin` (the built-in model), a size preset with random weights (`tiny`,
     /// `small-droid`, ...), or a checkpoint directory.
-    #[arg(long, default_value = "demo")]
+    #[arg(long, default_value = "builtin")]
     pub model: String,
     /// Robot counts to run.
     #[arg(long, value_delimiter = ',', default_value = "1,4,8,16")]
@@ -291,6 +299,9 @@ pub struct BenchServeArgs {
     pub max_batch_size: usize,
     #[arg(long, default_value_t = 5000)]
     pub max_queue_delay_us: u64,
+    /// As `serve --prefix-group-tokens` (0: one prefix pass per batch).
+    #[arg(long)]
+    pub prefix_group_tokens: Option<usize>,
     /// Only run with batching on.
     #[arg(long)]
     pub no_compare: bool,

@@ -27,8 +27,9 @@ fn init_logs(format: LogFormat) {
     }
 }
 
-/// The checkpoint to load: the given directory, or the built-in model, written once per crate
-/// version into the user's cache directory (or the temp directory) and reused after that.
+/// The checkpoint to load: the given directory, or the built-in model (the trained miniature,
+/// compiled in), written once per content fingerprint into the user's cache directory (or the
+/// temp directory) and reused after that.
 fn checkpoint_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
     if let Some(dir) = given {
         return Ok(dir);
@@ -37,19 +38,20 @@ fn checkpoint_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
         .map(PathBuf::from)
         .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
         .unwrap_or_else(std::env::temp_dir);
-    let dir = base
-        .join("imle-vla")
-        .join(format!("demo-{}", env!("CARGO_PKG_VERSION")));
+    let dir = base.join("imle-vla").join(format!(
+        "builtin-{}",
+        imle_vla::engine::builtin::fingerprint()
+    ));
     if !dir.join("config.json").is_file() {
         // Write beside and rename, so an interrupted write never looks complete.
         let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
-        imle_vla::engine::demo::write_demo_checkpoint(&tmp)
+        imle_vla::engine::builtin::write_builtin_model(&tmp)
             .context("writing the built-in model")?;
         if std::fs::rename(&tmp, &dir).is_err() {
             // Another process won the race; use its copy.
             let _ = std::fs::remove_dir_all(&tmp);
         }
-        tracing::info!(dir = %dir.display(), "wrote the built-in demo model");
+        tracing::info!(dir = %dir.display(), "wrote the built-in model (the trained miniature)");
     }
     Ok(dir)
 }
@@ -93,7 +95,7 @@ async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
     let mut _cleanup = None;
     let dir = if path.is_dir() {
         path
-    } else if args.model == "demo" {
+    } else if args.model == "builtin" {
         checkpoint_dir(None)?
     } else {
         let tmp = std::env::temp_dir().join(format!(
@@ -105,7 +107,11 @@ async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
         _cleanup = Some(RemoveOnDrop(tmp.clone()));
         tmp
     };
-    let engine = load_engine(dir, EngineOptions::default()).await?;
+    let opts = EngineOptions {
+        prefix_group_tokens: args.prefix_group_tokens,
+        ..Default::default()
+    };
+    let engine = load_engine(dir, opts).await?;
     bench_suite(engine, &args).await
 }
 
@@ -177,6 +183,7 @@ fn main() -> anyhow::Result<()> {
             Command::Serve(args) => serve_cmd(args).await,
             Command::BenchServe(args) => bench_serve_cmd(args).await,
             Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
+            Command::ExportDefault { dir } => imle_vla::engine::builtin::write_builtin_model(&dir),
             Command::Bench {
                 config,
                 batch,

@@ -184,6 +184,45 @@ fn batch_rows_equal_single_inputs_and_candidates_share_the_prefix() {
     }
 }
 
+/// The prefix computed in groups (one observation per pass, or both in one) and joined gives the
+/// same suffix pass as one prefix pass over the batch. The fixture's two observations have
+/// different valid lengths, so the join pads the shorter group's keys (masked, contributing
+/// exact zeros); only the summation layout over a longer row can move the last bits.
+#[test]
+fn a_prefix_in_groups_equals_one_pass() {
+    let cfg = Pi05Config::tiny();
+    let ckpt = Checkpoint::open(&fixture("model.safetensors"), &cfg, None).unwrap();
+    let backbone = ckpt.backbone(&cfg, DType::F32, &Device::Cpu).unwrap();
+    let expert = ckpt.expert(&cfg, DType::F32, &Device::Cpu).unwrap();
+    let fx = Fx::new();
+    let noise = &fx.t["noise"];
+    let cond = expert.condition(&[0.3]).unwrap();
+    let (imgs, per, toks) = fx.packed(&[0, 1]);
+    let inputs = PrefixInputs {
+        images: imgs.as_ref(),
+        images_per_obs: &per,
+        tokens: &toks,
+    };
+    let one = backbone.prefix(&inputs, false).unwrap().cache;
+    assert_ne!(
+        one.valid_len[0], one.valid_len[1],
+        "the fixture rows differ in length"
+    );
+    let reference = expert
+        .velocity(&expert.suffix_context(&one, 1).unwrap(), noise, &cond)
+        .unwrap();
+    for budget in [1, usize::MAX] {
+        let grouped = backbone.prefix_grouped(&inputs, budget).unwrap();
+        assert_eq!(grouped.valid_len, one.valid_len);
+        assert_eq!(grouped.padded_len(), one.padded_len());
+        let v = expert
+            .velocity(&expert.suffix_context(&grouped, 1).unwrap(), noise, &cond)
+            .unwrap();
+        let d = max_abs(&v, &reference);
+        assert!(d < 1e-5, "budget {budget}: grouped prefix differs by {d}");
+    }
+}
+
 fn write_variant(edit: impl FnOnce(&mut HashMap<String, Tensor>)) -> (tempfile::TempDir, PathBuf) {
     let mut t = candle_core::safetensors::load(fixture("model.safetensors"), &Device::Cpu).unwrap();
     edit(&mut t);

@@ -9,7 +9,7 @@ use imle_vla::engine::{Engine, EngineOptions, InferParams, NoiseSource};
 use imle_vla::model::pi05::JointInputs;
 use imle_vla::model::weights::{expected_tensors, Checkpoint, Part};
 use imle_vla::model::Pi05Config;
-use imle_vla::train::lerobot::Dataset;
+use imle_vla::train::lerobot::{Dataset, ImageStorage};
 use imle_vla::train::mini;
 use imle_vla::train::sample::Sample;
 use imle_vla::train::{loss, TrainConfig, Trainer};
@@ -342,6 +342,59 @@ fn lerobot_round_trip_clamps_chunks_at_episode_end() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("info.json"), "{err}");
+}
+
+fn ffmpeg_installed() -> bool {
+    std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .output()
+        .is_ok_and(|o| o.status.success())
+}
+
+/// Cameras stored as videos (LeRobot v3's usual layout: one mp4 per camera, episodes back to
+/// back, located through `meta/episodes`) decode through ffmpeg to exactly the frames the PNG
+/// layout stores (the test writes lossless H.264 RGB, so any difference is a reader bug).
+/// Without ffmpeg (CI installs it) the reader must say that ffmpeg is what is missing.
+#[test]
+fn lerobot_video_cameras_decode_to_the_same_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (png, vid) = (tmp.path().join("png"), tmp.path().join("vid"));
+    mini::make_dataset(&png, 3, 4).unwrap();
+    if !ffmpeg_installed() {
+        // The same dataset claiming video cameras: the error names ffmpeg and how to get it.
+        let info_path = png.join("meta/info.json");
+        let info = std::fs::read_to_string(&info_path).unwrap();
+        std::fs::write(&info_path, info.replace("\"image\"", "\"video\"")).unwrap();
+        let err = format!("{:#}", Dataset::open(&png).unwrap_err());
+        assert!(err.contains("ffmpeg") && err.contains("install"), "{err}");
+        eprintln!("ffmpeg is not installed: only the missing-ffmpeg error was checked");
+        return;
+    }
+    mini::make_dataset_as(&vid, 3, 4, ImageStorage::Video).unwrap();
+    let info = std::fs::read_to_string(vid.join("meta/info.json")).unwrap();
+    assert!(info.contains("\"video\""), "{info}");
+    let (a, b) = (Dataset::open(&png).unwrap(), Dataset::open(&vid).unwrap());
+    let sa = a.slot_map(&[]).unwrap();
+    let sb = b.slot_map(&[]).unwrap();
+    let (fa, fb) = (a.frames(16, &sa), b.frames(16, &sb));
+    assert_eq!(fa.len(), 3 * mini::task::EPISODE_STEPS);
+    assert_eq!(fa.len(), fb.len());
+    for (i, (x, y)) in fa.iter().zip(&fb).enumerate() {
+        assert_eq!(x.state, y.state, "frame {i}");
+        assert_eq!(x.actions, y.actions, "frame {i}");
+        assert!(
+            x.images["base_0_rgb"] == y.images["base_0_rgb"],
+            "frame {i}: the decoded video frame differs from the PNG"
+        );
+    }
+    // A corrupt video file is a clear error naming ffmpeg, not a panic.
+    let mp4 = vid.join(format!(
+        "videos/{}/chunk-000/file-000.mp4",
+        mini::task::CAMERA_KEY
+    ));
+    std::fs::write(&mp4, b"not a video").unwrap();
+    let err = format!("{:#}", Dataset::open(&vid).unwrap_err());
+    assert!(err.contains("ffmpeg failed"), "{err}");
 }
 
 #[test]

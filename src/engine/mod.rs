@@ -4,6 +4,7 @@
 //! draw noise) and may run on any thread. `Engine::infer_batch` runs one backbone pass over all
 //! prepared requests and each head over its rows; it blocks, so it belongs on model threads.
 
+pub mod builtin;
 mod config;
 pub mod demo;
 mod noise;
@@ -45,7 +46,16 @@ pub struct EngineOptions {
     pub tokenizer: Option<PathBuf>,
     /// Run on the CPU even in a CUDA build.
     pub force_cpu: bool,
+    /// Most valid prefix positions per backbone pass (`Pi05Backbone::prefix_grouped`); a batch
+    /// with more runs its prefix in several passes. `None`: `DEFAULT_PREFIX_GROUP_TOKENS` on the
+    /// CPU, one pass on a GPU; 0: one pass.
+    pub prefix_group_tokens: Option<usize>,
 }
+
+/// On 2 CPU cores a prefix pass is compute-bound beyond about one observation of a DROID-sized
+/// model (552 positions): larger passes only grow the working set (measured with `imle-vla
+/// bench`, backbone rows: 122.9 ms at batch 1 against 128.4 ms per row at batch 8).
+pub const DEFAULT_PREFIX_GROUP_TOKENS: usize = 1024;
 
 /// A prepared request: validated, preprocessed, ready for the model. Opaque to transports.
 pub struct PreparedRequest {
@@ -78,6 +88,7 @@ pub struct Engine {
     prompt_format: PromptFormat,
     metadata: ModelMetadata,
     device: Device,
+    prefix_group_tokens: usize,
 }
 
 fn device_and_dtype(force_cpu: bool) -> Result<(Device, DType)> {
@@ -225,6 +236,12 @@ impl Engine {
                 PromptStyle::Lerobot => PromptFormat::LeRobot,
             },
             metadata,
+            prefix_group_tokens: match opts.prefix_group_tokens {
+                Some(0) => usize::MAX,
+                Some(n) => n,
+                None if device.is_cpu() => DEFAULT_PREFIX_GROUP_TOKENS,
+                None => usize::MAX,
+            },
             device,
         })
     }
@@ -399,13 +416,13 @@ impl Engine {
             None
         };
         let t0 = Instant::now();
-        let prefix = self.backbone.prefix(
+        let cache = self.backbone.prefix_grouped(
             &PrefixInputs {
                 images: images.as_ref(),
                 images_per_obs: &per_obs,
                 tokens: &tokens,
             },
-            false,
+            self.prefix_group_tokens,
         )?;
         let backbone_s = t0.elapsed().as_secs_f64();
 
@@ -421,7 +438,7 @@ impl Engine {
             let rows = &order[start..start + len];
             let head = &self.heads[key.0];
             let t1 = Instant::now();
-            let view = prefix.cache.narrow(start, len)?;
+            let view = cache.narrow(start, len)?;
             let ctx = head.expert().suffix_context(&view, 1)?;
             let mut z = Vec::with_capacity(len * hz * d);
             for &i in rows {

@@ -167,6 +167,54 @@ impl PrefixCache {
         self.key_bias.dim(3).unwrap_or(0)
     }
 
+    /// Caches of consecutive groups of observations as one: keys and values padded along the
+    /// prefix axis to the longest (the padding masked in the key bias, so attention over it is
+    /// exactly what each group's own cache gives).
+    pub fn concat(parts: &[PrefixCache]) -> Result<PrefixCache> {
+        if parts.len() == 1 {
+            return Ok(parts[0].clone());
+        }
+        let first = parts
+            .first()
+            .ok_or_else(|| candle_core::Error::Msg("no prefix caches to join".into()))?;
+        let p = parts.iter().map(|c| c.padded_len()).max().unwrap_or(0);
+        let pad_to = |t: &Tensor, axis: usize, value: f32| -> Result<Tensor> {
+            let have = t.dim(axis)?;
+            if have == p {
+                return Ok(t.clone());
+            }
+            let mut dims = t.dims().to_vec();
+            dims[axis] = p - have;
+            let fill = (Tensor::ones(dims, DType::F32, t.device())? * value as f64)?
+                .to_dtype(t.dtype())?;
+            Tensor::cat(&[t, &fill], axis)
+        };
+        let mut layers = Vec::with_capacity(first.layers.len());
+        for li in 0..first.layers.len() {
+            let ks = parts
+                .iter()
+                .map(|c| pad_to(&c.layers[li].k, 2, 0.0))
+                .collect::<Result<Vec<_>>>()?;
+            let vs = parts
+                .iter()
+                .map(|c| pad_to(&c.layers[li].v, 2, 0.0))
+                .collect::<Result<Vec<_>>>()?;
+            layers.push(LayerKv {
+                k: Tensor::cat(&ks, 0)?,
+                v: Tensor::cat(&vs, 0)?,
+            });
+        }
+        let biases = parts
+            .iter()
+            .map(|c| pad_to(&c.key_bias, 3, MASKED_LOGIT))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(PrefixCache {
+            layers,
+            key_bias: Tensor::cat(&biases, 0)?,
+            valid_len: parts.iter().flat_map(|c| c.valid_len.clone()).collect(),
+        })
+    }
+
     /// Observations `start .. start+len` as a view (no copy: candle narrows share storage).
     pub fn narrow(&self, start: usize, len: usize) -> Result<PrefixCache> {
         Ok(PrefixCache {

@@ -198,6 +198,51 @@ impl Pi05Backbone {
     }
 }
 
+impl Pi05Backbone {
+    /// The inference prefix (no final hidden states) computed over consecutive groups of
+    /// observations holding at most `max_tokens` valid prefix positions each (always at least one
+    /// observation), joined into one cache. Batching many observations into one pass buys little
+    /// once a pass is compute-bound, and smaller passes keep activations in cache; the result is
+    /// the same as one pass over all of them (`PrefixCache::concat`).
+    pub fn prefix_grouped(&self, inp: &PrefixInputs, max_tokens: usize) -> Result<PrefixCache> {
+        let patches = self.cfg.vision.num_patches();
+        let b = inp.tokens.len();
+        if inp.images_per_obs.len() != b {
+            candle_core::bail!(
+                "images_per_obs has {} rows, tokens {b}",
+                inp.images_per_obs.len()
+            );
+        }
+        let mut parts = Vec::new();
+        let (mut start, mut img_start) = (0usize, 0usize);
+        while start < b {
+            let (mut end, mut used) = (start, 0usize);
+            while end < b {
+                let len = inp.images_per_obs[end] * patches + inp.tokens[end].len();
+                if end > start && used + len > max_tokens {
+                    break;
+                }
+                used += len;
+                end += 1;
+            }
+            let n_img: usize = inp.images_per_obs[start..end].iter().sum();
+            let images = match inp.images {
+                Some(t) if n_img > 0 => Some(t.narrow(0, img_start, n_img)?),
+                _ => None,
+            };
+            let group = PrefixInputs {
+                images: images.as_ref(),
+                images_per_obs: &inp.images_per_obs[start..end],
+                tokens: &inp.tokens[start..end],
+            };
+            parts.push(self.prefix(&group, false)?.cache);
+            img_start += n_img;
+            start = end;
+        }
+        PrefixCache::concat(&parts)
+    }
+}
+
 /// The adaRMS modulations of every expert layer and the final norm for one time value (or one
 /// per row).
 #[derive(Clone, Debug)]

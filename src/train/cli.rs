@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 
 use super::run::{self, RunOptions, MODEL_FILE};
@@ -157,6 +157,18 @@ pub enum MiniTaskCommand {
         episodes: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Store the camera frames as lossless mp4 videos (needs ffmpeg) instead of PNGs.
+        #[arg(long)]
+        videos: bool,
+    },
+    /// Render the miniature's camera view with the robot at (X, Y) to a PNG (e.g. for a request
+    /// to the built-in model).
+    Render {
+        #[arg(allow_negative_numbers = true)]
+        x: f32,
+        #[arg(allow_negative_numbers = true)]
+        y: f32,
+        out: PathBuf,
     },
     /// A fresh miniature checkpoint (random weights, tokenizer, the dataset's norm stats).
     InitCheckpoint { dir: PathBuf, dataset: PathBuf },
@@ -170,7 +182,7 @@ pub enum MiniTaskCommand {
         episodes: usize,
         #[arg(long, default_value_t = 2000)]
         backbone_steps: u64,
-        #[arg(long, default_value_t = 800)]
+        #[arg(long, default_value_t = 1500)]
         head_steps: u64,
         #[arg(long, default_value_t = 32)]
         batch_size: usize,
@@ -200,7 +212,20 @@ pub fn mini_task(a: MiniTaskArgs) -> Result<()> {
             dir,
             episodes,
             seed,
-        } => super::mini::make_dataset(&dir, episodes, seed),
+            videos,
+        } => super::mini::make_dataset_as(
+            &dir,
+            episodes,
+            seed,
+            if videos {
+                super::lerobot::ImageStorage::Video
+            } else {
+                super::lerobot::ImageStorage::Png
+            },
+        ),
+        MiniTaskCommand::Render { x, y, out } => super::mini::task::render([x, y])
+            .save(&out)
+            .with_context(|| format!("cannot write {}", out.display())),
         MiniTaskCommand::InitCheckpoint { dir, dataset } => {
             super::mini::init_checkpoint(&dir, &dataset, 1)
         }

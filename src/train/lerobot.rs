@@ -210,6 +210,12 @@ fn decode_video(path: &Path, width: u32, height: u32) -> Result<Vec<RgbImage>> {
         );
     }
     let n = (width * height * 3) as usize;
+    if n == 0 {
+        bail!(
+            "{}: the video feature has no height/width in info.json",
+            path.display()
+        );
+    }
     Ok(out
         .stdout
         .chunks_exact(n)
@@ -462,8 +468,70 @@ impl Dataset {
     }
 }
 
+/// How a written dataset stores its camera frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageStorage {
+    /// PNG bytes inside the data parquet (`dtype: image`).
+    Png,
+    /// One lossless H.264 RGB video per camera, all episodes back to back, as LeRobot v3 lays
+    /// them out (`dtype: video`); needs `ffmpeg` with libx264.
+    Video,
+}
+
 /// Write `episodes` (images under their dataset keys, PNG-encoded) as a LeRobot v3 dataset.
 pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &str) -> Result<()> {
+    write_dataset_as(root, episodes, fps, robot_type, ImageStorage::Png)
+}
+
+const VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+
+/// Encode frames (all the same size) losslessly into one mp4 through ffmpeg.
+fn encode_video(path: &Path, frames: &[&RgbImage], fps: f64) -> Result<()> {
+    use std::io::Write;
+    let first = frames.first().context("no frames to encode")?;
+    if !ffmpeg_available() {
+        bail!("writing a video dataset needs `ffmpeg` on PATH");
+    }
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut child = std::process::Command::new("ffmpeg")
+        .args([
+            "-v", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s",
+        ])
+        .arg(format!("{}x{}", first.width(), first.height()))
+        .args(["-r", &fps.to_string(), "-i", "-"])
+        .args(["-c:v", "libx264rgb", "-qp", "0", "-preset", "ultrafast"])
+        .arg(path)
+        .stdin(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .context("cannot start ffmpeg")?;
+    {
+        let mut stdin = child.stdin.take().context("ffmpeg stdin")?;
+        for f in frames {
+            stdin.write_all(f.as_raw())?;
+        }
+    }
+    let out = child.wait_with_output()?;
+    if !out.status.success() {
+        bail!(
+            "ffmpeg could not encode {}: {}",
+            path.display(),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    Ok(())
+}
+
+/// Write `episodes` as a LeRobot v3 dataset, the cameras stored as `storage` says.
+pub fn write_dataset_as(
+    root: &Path,
+    episodes: &[Episode],
+    fps: f64,
+    robot_type: &str,
+    storage: ImageStorage,
+) -> Result<()> {
     let first = episodes.first().context("no episodes to write")?;
     let cams: Vec<String> = first
         .images
@@ -491,8 +559,10 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
             false,
         )
     };
+    let video = storage == ImageStorage::Video;
+    let png_cams: &[String] = if video { &[] } else { &cams };
     let mut fields = Vec::new();
-    for c in &cams {
+    for c in png_cams {
         fields.push(Field::new(c, img_type.clone(), false));
     }
     fields.push(list("observation.state"));
@@ -503,7 +573,7 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
     }
     let schema = Arc::new(Schema::new(fields));
 
-    let mut img_cols: Vec<(BinaryBuilder, StringBuilder)> = cams
+    let mut img_cols: Vec<(BinaryBuilder, StringBuilder)> = png_cams
         .iter()
         .map(|_| (BinaryBuilder::new(), StringBuilder::new()))
         .collect();
@@ -522,7 +592,12 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
         let task_index = tasks.iter().position(|t| *t == e.task).expect("collected") as i64;
         let start = global;
         for t in 0..e.actions.len() {
-            for (c, (b, p)) in cams.iter().zip(img_cols.iter_mut()) {
+            for c in &cams {
+                if !e.images[t].contains_key(c) {
+                    bail!("episode {} frame {t} lacks camera {c}", e.index);
+                }
+            }
+            for (c, (b, p)) in png_cams.iter().zip(img_cols.iter_mut()) {
                 let im = e.images[t]
                     .get(c)
                     .with_context(|| format!("episode {} frame {t} lacks camera {c}", e.index))?;
@@ -593,33 +668,64 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
         "data/chunk_index",
         "data/file_index",
     ];
-    let eschema = Arc::new(Schema::new(
-        names
-            .iter()
-            .map(|n| Field::new(*n, DataType::Int64, false))
-            .collect::<Vec<_>>(),
-    ));
-    let mut ecols: Vec<Int64Builder> = names.iter().map(|_| Int64Builder::new()).collect();
-    for (idx, len, from, to, _) in &ep_rows {
-        for (b, v) in ecols.iter_mut().zip([*idx, *len, *from, *to, 0, 0]) {
-            b.append_value(v);
+    let mut efields: Vec<Field> = names
+        .iter()
+        .map(|n| Field::new(*n, DataType::Int64, false))
+        .collect();
+    let mut ecols: Vec<ArrayRef> = {
+        let mut b: Vec<Int64Builder> = names.iter().map(|_| Int64Builder::new()).collect();
+        for (idx, len, from, to, _) in &ep_rows {
+            for (b, v) in b.iter_mut().zip([*idx, *len, *from, *to, 0, 0]) {
+                b.append_value(v);
+            }
+        }
+        b.into_iter()
+            .map(|mut b| Arc::new(b.finish()) as ArrayRef)
+            .collect()
+    };
+    if video {
+        for c in &cams {
+            // Every episode of this camera back to back in chunk 0, file 0.
+            let frames: Vec<&RgbImage> = episodes
+                .iter()
+                .flat_map(|e| e.images.iter().map(|m| &m[c]))
+                .collect();
+            encode_video(&root.join(fmt_path(VIDEO_PATH, c, 0, 0)), &frames, fps)?;
+            let (mut chunk, mut file) = (Int64Builder::new(), Int64Builder::new());
+            let (mut from, mut to) = (
+                arrow_array::builder::Float64Builder::new(),
+                arrow_array::builder::Float64Builder::new(),
+            );
+            for (_, _, start, end, _) in &ep_rows {
+                chunk.append_value(0);
+                file.append_value(0);
+                from.append_value(*start as f64 / fps);
+                to.append_value(*end as f64 / fps);
+            }
+            for (n, t) in [
+                ("chunk_index", DataType::Int64),
+                ("file_index", DataType::Int64),
+                ("from_timestamp", DataType::Float64),
+                ("to_timestamp", DataType::Float64),
+            ] {
+                efields.push(Field::new(format!("videos/{c}/{n}"), t, false));
+            }
+            ecols.push(Arc::new(chunk.finish()));
+            ecols.push(Arc::new(file.finish()));
+            ecols.push(Arc::new(from.finish()));
+            ecols.push(Arc::new(to.finish()));
         }
     }
     write_parquet(
         &root.join("meta/episodes/chunk-000/file-000.parquet"),
-        RecordBatch::try_new(
-            eschema,
-            ecols
-                .into_iter()
-                .map(|mut b| Arc::new(b.finish()) as ArrayRef)
-                .collect(),
-        )?,
+        RecordBatch::try_new(Arc::new(Schema::new(efields)), ecols)?,
     )?;
 
     let mut features = serde_json::Map::new();
     for c in &cams {
         let im = &first.images[0][c];
-        features.insert(c.clone(), json!({"dtype": "image", "shape": [im.height(), im.width(), 3], "names": ["height", "width", "channels"]}));
+        let dtype = if video { "video" } else { "image" };
+        features.insert(c.clone(), json!({"dtype": dtype, "shape": [im.height(), im.width(), 3], "names": ["height", "width", "channels"]}));
     }
     features.insert(
         "observation.state".into(),
@@ -651,7 +757,7 @@ pub fn write_dataset(root: &Path, episodes: &[Episode], fps: f64, robot_type: &s
         "fps": fps,
         "splits": {"train": format!("0:{}", episodes.len())},
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-        "video_path": null,
+        "video_path": if video { json!(VIDEO_PATH) } else { Value::Null },
         "features": features,
     });
     std::fs::write(

@@ -31,6 +31,10 @@ pub struct SampleMetrics {
     pub modes_covered: usize,
     /// Total variation between the valid samples' mode histogram and (0.5, 0.5); 1 if none.
     pub balance_tv: f64,
+    /// Mean |sideways excursion| over all samples, in units of the demonstrated amplitude
+    /// (`task::excursion`): 1 for samples on the modes, 0 for the L2 mean, 0.5 for samples spread
+    /// evenly between the two modes (what the m = 2 objective's optimum is; see the report).
+    pub excursion_ratio: f64,
 }
 
 /// Draw `n` chunks for the observation at `start` from `head` (one prefix, n rows over it).
@@ -76,7 +80,9 @@ pub fn sample_chunks(
 /// Mode statistics of chunks sampled at `start`, validity radius `r` (max per-waypoint).
 pub fn mode_metrics(chunks: &[(Chunk, [f32; 2])], r: f32) -> SampleMetrics {
     let (mut left, mut right) = (0usize, 0usize);
+    let mut excursion = 0.0f64;
     for (c, start) in chunks {
+        excursion += (task::excursion(*start, c) / task::AMPLITUDE).abs() as f64;
         let refs = task::reference_chunks(*start, c.len());
         let dl = task::max_deviation(c, &refs[0]);
         let dr = task::max_deviation(c, &refs[1]);
@@ -105,6 +111,7 @@ pub fn mode_metrics(chunks: &[(Chunk, [f32; 2])], r: f32) -> SampleMetrics {
             .filter(|&&k| k as f64 >= 0.01 * n)
             .count(),
         balance_tv: tv,
+        excursion_ratio: excursion / n,
     }
 }
 
@@ -245,4 +252,49 @@ pub fn engine_with(dir: &Path, cimle: Option<&Path>) -> Result<Engine> {
             ..Default::default()
         },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+
+    /// E over targets at -1/+1 (half each) of min over m draws of (a - t)^2, by Monte Carlo.
+    fn imle_loss(m: usize, draw: impl Fn(&mut StdRng) -> f32) -> f64 {
+        let mut rng = StdRng::seed_from_u64(5);
+        let n = 200_000;
+        let mut total = 0.0f64;
+        for i in 0..n {
+            let t = if i % 2 == 0 { -1.0f32 } else { 1.0 };
+            let best = (0..m)
+                .map(|_| (draw(&mut rng) - t).powi(2))
+                .fold(f32::INFINITY, f32::min);
+            total += best as f64;
+        }
+        total / n as f64
+    }
+
+    /// Why the miniature's m = 2 head fills the space between the modes: for one observation with
+    /// two equally likely modes at -A and +A (A = 1 here), the cIMLE objective with m = 2 scores
+    /// samples spread evenly over [-A, A] (2/3) better than samples on the modes (1) or the
+    /// collapsed mean (1). With m = 5 samples on the modes win (1/8 vs 4/21).
+    #[test]
+    fn the_m2_objective_prefers_filling_between_two_modes() {
+        let modes = |r: &mut StdRng| if r.random_bool(0.5) { -1.0 } else { 1.0 };
+        let uniform = |r: &mut StdRng| r.random_range(-1.0f32..1.0);
+        let mean = |_: &mut StdRng| 0.0f32;
+        let (m2_modes, m2_uniform, m2_mean) = (
+            imle_loss(2, modes),
+            imle_loss(2, uniform),
+            imle_loss(2, mean),
+        );
+        // Exact values: 1, 2/3, 1; Monte Carlo error about 0.01 at 200k draws.
+        assert!((m2_modes - 1.0).abs() < 0.02, "{m2_modes}");
+        assert!((m2_uniform - 2.0 / 3.0).abs() < 0.02, "{m2_uniform}");
+        assert!((m2_mean - 1.0).abs() < 1e-6, "{m2_mean}");
+        let (m5_modes, m5_uniform) = (imle_loss(5, modes), imle_loss(5, uniform));
+        assert!((m5_modes - 0.125).abs() < 0.01, "{m5_modes}");
+        assert!((m5_uniform - 4.0 / 21.0).abs() < 0.01, "{m5_uniform}");
+        assert!(m5_modes < m5_uniform && m2_uniform < m2_modes);
+    }
 }

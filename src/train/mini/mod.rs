@@ -13,7 +13,7 @@ use anyhow::{Context, Result};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
-use super::lerobot::{write_dataset, Episode};
+use super::lerobot::{write_dataset_as, Episode, ImageStorage};
 use crate::engine::{
     CheckpointConfig, CimleHeadConfig, FlowHeadConfig, HeadsConfig, ModelSpec, PromptStyle,
 };
@@ -59,8 +59,18 @@ pub fn mini_config() -> Pi05Config {
     }
 }
 
-/// `episodes` demonstrations as a LeRobot v3 dataset in `dir`.
+/// `episodes` demonstrations as a LeRobot v3 dataset in `dir` (images as PNG in the parquet).
 pub fn make_dataset(dir: &Path, episodes: usize, seed: u64) -> Result<()> {
+    make_dataset_as(dir, episodes, seed, ImageStorage::Png)
+}
+
+/// `episodes` demonstrations as a LeRobot v3 dataset in `dir`, images stored as `storage` says.
+pub fn make_dataset_as(
+    dir: &Path,
+    episodes: usize,
+    seed: u64,
+    storage: ImageStorage,
+) -> Result<()> {
     let mut rng = StdRng::seed_from_u64(seed);
     let eps: Vec<Episode> = (0..episodes)
         .map(|i| {
@@ -78,7 +88,7 @@ pub fn make_dataset(dir: &Path, episodes: usize, seed: u64) -> Result<()> {
             }
         })
         .collect();
-    write_dataset(dir, &eps, 10.0, "point2d")
+    write_dataset_as(dir, &eps, 10.0, "point2d", storage)
 }
 
 /// q01/q99 (and mean/std) of each dimension.

@@ -44,6 +44,9 @@ struct HeadResult {
     hz: f64,
 }
 
+/// Learning rate of every head on the frozen backbone (warm-up 50 steps, cosine to 5%).
+pub const HEAD_LR: f64 = 1e-3;
+
 /// Validity radius: 3 sigma of the demonstrations' spread (their amplitude's std).
 pub const VALID_RADIUS: f32 = 3.0 * task::AMPLITUDE_STD;
 
@@ -133,7 +136,7 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
             m: *m,
             steps: o.head_steps,
             batch_size: o.batch_size,
-            lr: 3e-4,
+            lr: HEAD_LR,
             warmup: 50,
             final_lr_frac: 0.05,
             seed: 100 + i as u64,
@@ -272,6 +275,25 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
     Ok(())
 }
 
+/// What the excursion column means and what the cIMLE objective predicts for it (the derivation
+/// is checked by `eval::tests::the_m2_objective_prefers_filling_between_two_modes`).
+const EXCURSION_NOTE: &str = "
+Excursion |a|/A: each sample's sideways amplitude (least-squares fit of its chunk to the \
+demonstrations' `sin(pi u)` bulge), averaged in absolute value and divided by the demonstrated \
+amplitude A = 0.28: 1 = on a mode, 0 = the L2 mean through the obstacle.
+
+Why the m = 2 head can miss the validity target while covering both modes. Each start \
+observation has two equally likely modes, -A and +A. Per observation the cIMLE objective is \
+E_target E_z min_j ||G(z_j) - target||^2. With m = 2 and samples exactly on the modes, half the \
+time both candidates land on the wrong side, so the loss is A^2, the same as the collapsed mean; \
+samples spread evenly over [-A, A] score 2/3 A^2, and a symmetric pair of values +-c is best at \
+c = A (1 - 2^(1-m)) = A/2. So the objective itself, minimised exactly, prefers filling the space \
+between the modes (expected |a|/A = 0.5, valid fraction about 2 x 0.06 / (2 x 0.28) = 0.21 \
+under the 0.06 radius) to sitting on them. With m = 5 samples on the modes beat the even \
+spread (A^2/8 against 4/21 A^2) and the best symmetric pair is at 0.94 A. In closed loop the two modes stop \
+being equal once the first executed steps move the robot off the centre line.
+";
+
 fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> String {
     let mut s = String::new();
     s.push_str(
@@ -285,7 +307,7 @@ fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> 
          waypoints, 32x32 camera image + state in the prompt. Model: pi0.5 architecture \
          (SigLIP 1 layer, VLM and expert 2 layers, width 64). Backbone: flow matching with the \
          backbone trained for {} steps ({:.0} s). Each head: {} steps on the frozen backbone, \
-         batch {}, cIMLE heads initialised from the pretrained flow head. Mode metrics over {} \
+         batch {}, lr {HEAD_LR} with warm-up and cosine decay, cIMLE heads initialised from the pretrained flow head. Mode metrics over {} \
          start observations x {} samples; valid = max waypoint deviation from a demonstrated \
          mode < {:.2} (3 sigma of the demonstrations' spread). Closed loop: {} episodes through \
          the engine, 8 of 16 actions executed per query. Frequency: engine requests/s at batch \
@@ -301,17 +323,18 @@ fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> 
         o.closed_loop_episodes,
         total_s
     ));
-    s.push_str("| head | valid fraction | left / right (all samples) | modes covered | balance (TV) | closed-loop success | collisions | inference Hz | train s | final loss |\n");
-    s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
+    s.push_str("| head | valid fraction | left / right (all samples) | modes covered | balance (TV) | excursion \\|a\\|/A | closed-loop success | collisions | inference Hz | train s | final loss |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
     for h in r {
         s.push_str(&format!(
-            "| {} | {:.3} | {:.3} / {:.3} | {} | {:.3} | {:.3} | {:.3} | {:.0} | {:.0} | {:.4} |\n",
+            "| {} | {:.3} | {:.3} / {:.3} | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.0} | {:.0} | {:.4} |\n",
             h.name,
             h.metrics.valid_fraction,
             h.metrics.left,
             h.metrics.right,
             h.metrics.modes_covered,
             h.metrics.balance_tv,
+            h.metrics.excursion_ratio,
             h.closed_loop.success,
             h.closed_loop.collision,
             h.hz,
@@ -319,6 +342,7 @@ fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> 
             h.final_loss
         ));
     }
+    s.push_str(EXCURSION_NOTE);
     s.push_str("\n![sampled trajectories](mini-task.png)\n\n");
     s.push_str(&format!(
         "Panels left to right: {}. Blue: 100 sampled chunks from the start (0.5, 0.1); grey: \

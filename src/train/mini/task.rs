@@ -73,6 +73,26 @@ pub fn reference_chunks(start: [f32; 2], h: usize) -> [Vec<[f32; 2]>; 2] {
     [chunk(-1.0), chunk(1.0)]
 }
 
+/// The sideways excursion of a chunk from `start`, signed (right positive): the least-squares
+/// amplitude `a` of `x_k - line_k = a * sin(pi u_k)`, where `line` is the straight path to the
+/// goal. A demonstration has `|a|` = its amplitude (about `AMPLITUDE`); the L2 mean has 0.
+pub fn excursion(start: [f32; 2], chunk: &[[f32; 2]]) -> f32 {
+    let t = EPISODE_STEPS as f32;
+    let (mut num, mut den) = (0.0f32, 0.0f32);
+    for (k, p) in chunk.iter().enumerate() {
+        let u = ((k + 1).min(EPISODE_STEPS)) as f32 / t;
+        let line = path_point(start, 0.0, 0.0, u);
+        let s = (std::f32::consts::PI * u).sin();
+        num += (p[0] - line[0]) * s;
+        den += s * s;
+    }
+    if den > 0.0 {
+        num / den
+    } else {
+        0.0
+    }
+}
+
 fn dist(a: [f32; 2], b: [f32; 2]) -> f32 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
@@ -183,6 +203,20 @@ mod tests {
             assert!(mean.collided);
         }
         assert!(sides.abs() < 20.0, "both sides are demonstrated");
+    }
+
+    #[test]
+    fn excursion_reads_back_the_amplitude() {
+        let start = [0.47, 0.12];
+        let [l, r] = reference_chunks(start, 16);
+        assert!((excursion(start, &l) + AMPLITUDE).abs() < 1e-5);
+        assert!((excursion(start, &r) - AMPLITUDE).abs() < 1e-5);
+        let mean: Vec<[f32; 2]> = l
+            .iter()
+            .zip(&r)
+            .map(|(a, b)| [(a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0])
+            .collect();
+        assert!(excursion(start, &mean).abs() < 1e-5);
     }
 
     #[test]
