@@ -17,7 +17,7 @@ mkl=target/mkl/release/imle-vla
     LD_LIBRARY_PATH=.venv-mkl/lib MKL_NUM_THREADS=2 OMP_NUM_THREADS=2 $mkl bench --config small-droid --iters 10 --warmup 2
   fi
   echo "## server, small-droid"
-  $bin bench-serve --model small-droid --robots 1,8 --seconds 8
+  $bin bench-serve --model small-droid --robots 1,8 --seconds 6 --rounds 5
   echo "## server, tiny"
-  $bin bench-serve --model tiny --robots 1,8 --seconds 5
+  $bin bench-serve --model tiny --robots 1,8 --seconds 4 --rounds 5
 } 2>&1 | tee "$out"

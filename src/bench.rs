@@ -112,6 +112,33 @@ fn time<F: FnMut() -> Result<()>>(opts: &BenchOptions, mut f: F) -> Result<(f64,
     Ok(median_p99(&mut s))
 }
 
+/// Like `time` for two closures, alternating them every iteration so neither gets the warmer
+/// caches or the quieter moment of a shared machine.
+fn time_pair<F, G>(opts: &BenchOptions, mut f: F, mut g: G) -> Result<((f64, f64), (f64, f64))>
+where
+    F: FnMut() -> Result<()>,
+    G: FnMut() -> Result<()>,
+{
+    for _ in 0..opts.warmup {
+        f()?;
+        g()?;
+    }
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    for i in 0..opts.iters {
+        for which in [i % 2 == 0, i % 2 == 1] {
+            let t = Instant::now();
+            if which {
+                f()?;
+                a.push(t.elapsed().as_secs_f64());
+            } else {
+                g()?;
+                b.push(t.elapsed().as_secs_f64());
+            }
+        }
+    }
+    Ok((median_p99(&mut a), median_p99(&mut b)))
+}
+
 /// Run the benchmark and print one `key=value` line per figure.
 pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
     let m = load_model(config)?;
@@ -148,17 +175,20 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
         };
         let noise = Tensor::randn(0f32, 1.0, (b, h, d), &dev)?.to_dtype(m.backbone.dtype())?;
 
-        let (bb_med, bb_p99) = time(opts, || {
-            m.backbone.prefix(&inp, false)?;
-            Ok(())
-        })?;
-        // The engine's default on the CPU: the batch's prefix in passes of at most this many
-        // valid positions (a separate figure, so one pass and grouped compare in one run).
+        // One prefix pass over the batch, against the engine's default on the CPU: passes of at
+        // most `group` valid positions (interleaved, so the two compare fairly).
         let group = crate::engine::DEFAULT_PREFIX_GROUP_TOKENS;
-        let (gr_med, gr_p99) = time(opts, || {
-            m.backbone.prefix_grouped(&inp, group)?;
-            Ok(())
-        })?;
+        let ((bb_med, bb_p99), (gr_med, gr_p99)) = time_pair(
+            opts,
+            || {
+                m.backbone.prefix(&inp, false)?;
+                Ok(())
+            },
+            || {
+                m.backbone.prefix_grouped(&inp, group)?;
+                Ok(())
+            },
+        )?;
         let prefix = m.backbone.prefix(&inp, false)?;
         let ctx = m.flow.expert().suffix_context(&prefix.cache, 1)?;
         let cond = m.flow.expert().condition(&[1.0])?;
@@ -171,9 +201,10 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             ("flow10", &m.flow as &dyn ActionHead),
             ("cimle", &m.cimle as &dyn ActionHead),
         ] {
+            // As the engine runs a request: grouped prefix, then the head over the cache.
             let (med, p99) = time(opts, || {
-                let p = m.backbone.prefix(&inp, false)?;
-                let c = head.expert().suffix_context(&p.cache, 1)?;
+                let cache = m.backbone.prefix_grouped(&inp, group)?;
+                let c = head.expert().suffix_context(&cache, 1)?;
                 head.sample(&c, &noise, None)?
                     .to_dtype(DType::F32)?
                     .flatten_all()?
@@ -210,7 +241,7 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             step_med * 1e3
         );
         let ratio = head_times[0] / head_times[1];
-        let bound = (bb_med + 10.0 * step_med) / (bb_med + step_med);
+        let bound = (gr_med + 10.0 * step_med) / (gr_med + step_med);
         println!(
             "bench config={} batch={b} cimle_over_flow10_hz={:.3} bound={:.3} ratio_over_bound={:.3}",
             m.name,

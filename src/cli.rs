@@ -305,6 +305,10 @@ pub struct BenchServeArgs {
     /// Only run with batching on.
     #[arg(long)]
     pub no_compare: bool,
+    /// Rounds of the on/off comparison (the order alternates each round); the summary line gives
+    /// every round's Hz ratio and their median.
+    #[arg(long, default_value_t = 1)]
+    pub rounds: usize,
     /// Drive the deterministic stand-in model with this simulated cost per batch (ms) instead of
     /// a checkpoint: measures the server alone.
     #[arg(long, hide = true)]

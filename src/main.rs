@@ -129,22 +129,50 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
         println!(
             "head={head} engine alone (prepare + batch of 1, two 224x224 views): p50 {alone:.2} ms"
         );
-        for (label, max_batch_size) in &settings {
-            let batcher = BatcherConfig {
-                max_batch_size: *max_batch_size,
-                max_queue_delay: Duration::from_micros(args.max_queue_delay_us),
-                ..BatcherConfig::default()
-            };
-            let base = LoadConfig {
-                robots: 1,
-                duration: Duration::from_secs_f64(args.seconds),
-                warmup_requests: 2,
-                head: head.clone(),
-                flow_steps: None,
-            };
-            let reports = loadgen::run_suite(model.clone(), batcher, &args.robots, base).await?;
-            let title = format!("head={head} {label} (max_batch_size={max_batch_size})");
-            println!("{}", loadgen::format_table(&title, &reports));
+        // Hz per (setting, robot count), one entry per round. Rounds alternate the order of the
+        // settings, so slow drift of a shared machine's load does not favour either.
+        let mut hz: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); args.robots.len()]; settings.len()];
+        for round in 0..args.rounds.max(1) {
+            let mut order: Vec<usize> = (0..settings.len()).collect();
+            if round % 2 == 1 {
+                order.reverse();
+            }
+            for si in order {
+                let (label, max_batch_size) = settings[si];
+                let batcher = BatcherConfig {
+                    max_batch_size,
+                    max_queue_delay: Duration::from_micros(args.max_queue_delay_us),
+                    ..BatcherConfig::default()
+                };
+                let base = LoadConfig {
+                    robots: 1,
+                    duration: Duration::from_secs_f64(args.seconds),
+                    warmup_requests: 2,
+                    head: head.clone(),
+                    flow_steps: None,
+                };
+                let reports =
+                    loadgen::run_suite(model.clone(), batcher, &args.robots, base).await?;
+                for (k, r) in reports.iter().enumerate() {
+                    hz[si][k].push(r.hz);
+                }
+                let title = format!("head={head} {label} (max_batch_size={max_batch_size})");
+                println!("{}", loadgen::format_table(&title, &reports));
+            }
+        }
+        if settings.len() == 2 {
+            for (k, n) in args.robots.iter().enumerate() {
+                let mut ratios: Vec<f64> =
+                    hz[0][k].iter().zip(&hz[1][k]).map(|(a, b)| a / b).collect();
+                let listed: Vec<String> = ratios.iter().map(|r| format!("{r:.2}")).collect();
+                ratios.sort_by(f64::total_cmp);
+                println!(
+                    "head={head} robots={n} batching_on_over_off_hz rounds={} median={:.2} each={}",
+                    ratios.len(),
+                    ratios[ratios.len() / 2],
+                    listed.join(",")
+                );
+            }
         }
     }
     Ok(())

@@ -11,7 +11,7 @@ use common_fixture::{fixture, max_abs};
 use candle_core::{DType, Device, IndexOp, Tensor};
 use imle_vla::model::pi05::{joint_forward, JointInputs};
 use imle_vla::model::weights::Checkpoint;
-use imle_vla::model::{Pi05Config, PrefixInputs};
+use imle_vla::model::{ActionExpert, Pi05Backbone, Pi05Config, PrefixInputs};
 
 struct Fx {
     t: HashMap<String, Tensor>,
@@ -136,12 +136,18 @@ fn cached_suffix_pass_equals_joint_pass() {
     }
 }
 
-#[test]
-fn batch_rows_equal_single_inputs_and_candidates_share_the_prefix() {
+/// The fixture's tiny model, backbone and expert, in f32 on the CPU.
+fn tiny_fixture_model() -> (Pi05Config, Pi05Backbone, ActionExpert) {
     let cfg = Pi05Config::tiny();
     let ckpt = Checkpoint::open(&fixture("model.safetensors"), &cfg, None).unwrap();
     let backbone = ckpt.backbone(&cfg, DType::F32, &Device::Cpu).unwrap();
     let expert = ckpt.expert(&cfg, DType::F32, &Device::Cpu).unwrap();
+    (cfg, backbone, expert)
+}
+
+#[test]
+fn batch_rows_equal_single_inputs_and_candidates_share_the_prefix() {
+    let (cfg, backbone, expert) = tiny_fixture_model();
     let fx = Fx::new();
     let noise = &fx.t["noise"];
     let cond = expert.condition(&[0.7]).unwrap();
@@ -190,10 +196,7 @@ fn batch_rows_equal_single_inputs_and_candidates_share_the_prefix() {
 /// exact zeros); only the summation layout over a longer row can move the last bits.
 #[test]
 fn a_prefix_in_groups_equals_one_pass() {
-    let cfg = Pi05Config::tiny();
-    let ckpt = Checkpoint::open(&fixture("model.safetensors"), &cfg, None).unwrap();
-    let backbone = ckpt.backbone(&cfg, DType::F32, &Device::Cpu).unwrap();
-    let expert = ckpt.expert(&cfg, DType::F32, &Device::Cpu).unwrap();
+    let (_, backbone, expert) = tiny_fixture_model();
     let fx = Fx::new();
     let noise = &fx.t["noise"];
     let cond = expert.condition(&[0.3]).unwrap();

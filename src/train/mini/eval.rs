@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -240,6 +240,34 @@ pub fn frequency(engine: &Engine, head: &str, iters: usize) -> Result<f64> {
         run(k)?;
     }
     Ok(iters as f64 / t0.elapsed().as_secs_f64())
+}
+
+/// Requests per second of one head through the server: an in-process server on loopback, one
+/// robot on its own gRPC `Infer` stream, one request at a time (the load generator's request:
+/// one 224x224 view, resized by the server), for `seconds` after a warm-up.
+pub fn server_frequency(engine: Engine, head: &str, seconds: f64) -> Result<f64> {
+    use crate::serve::batcher::BatcherConfig;
+    use crate::serve::loadgen::{run_suite, LoadConfig};
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let reports = runtime.block_on(run_suite(
+        std::sync::Arc::new(engine),
+        BatcherConfig::default(),
+        &[1],
+        LoadConfig {
+            robots: 1,
+            duration: std::time::Duration::from_secs_f64(seconds),
+            warmup_requests: 5,
+            head: head.to_string(),
+            flow_steps: None,
+        },
+    ))?;
+    let r = reports.first().context("no load report")?;
+    if r.errors > 0 {
+        anyhow::bail!("{} of the server's answers were errors", r.errors);
+    }
+    Ok(r.hz)
 }
 
 /// An engine over checkpoint `dir` with `cimle` as its cimle head file.

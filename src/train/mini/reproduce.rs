@@ -42,6 +42,8 @@ struct HeadResult {
     metrics: SampleMetrics,
     closed_loop: ClosedLoop,
     hz: f64,
+    /// Through the server: one robot over loopback gRPC.
+    server_hz: f64,
 }
 
 /// Learning rate of every head on the frozen backbone (warm-up 50 steps, cosine to 5%).
@@ -216,9 +218,14 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
         let engine_head = if is_flow { "flow" } else { "cimle" };
         let cl = eval::closed_loop(&engine, engine_head, o.closed_loop_episodes, 8, 48, 99)?;
         let hz = eval::frequency(&engine, engine_head, 40)?;
+        let server_hz = eval::server_frequency(
+            eval::engine_with(&model, (!is_flow).then_some(head_path.as_path()))?,
+            engine_head,
+            4.0,
+        )?;
         eprintln!(
-            "      {name}: valid {:.3}, left {:.3} right {:.3}, success {:.3}, {:.0} Hz",
-            metrics.valid_fraction, metrics.left, metrics.right, cl.success, hz
+            "      {name}: valid {:.3}, left {:.3} right {:.3}, success {:.3}, {:.0} Hz (server {:.0} Hz)",
+            metrics.valid_fraction, metrics.left, metrics.right, cl.success, hz, server_hz
         );
         let plot_chunks =
             eval::sample_chunks(engine.backbone(), head.as_ref(), &enc, plot_start, 100, 5)?;
@@ -234,6 +241,7 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
             metrics,
             closed_loop: cl,
             hz,
+            server_hz,
         });
     }
 
@@ -310,8 +318,9 @@ fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> 
          batch {}, lr {HEAD_LR} with warm-up and cosine decay, cIMLE heads initialised from the pretrained flow head. Mode metrics over {} \
          start observations x {} samples; valid = max waypoint deviation from a demonstrated \
          mode < {:.2} (3 sigma of the demonstrations' spread). Closed loop: {} episodes through \
-         the engine, 8 of 16 actions executed per query. Frequency: engine requests/s at batch \
-         1 on this machine's CPU. Total run {:.0} s.\n\n",
+         the engine, 8 of 16 actions executed per query. Frequency: requests/s at batch 1 on this \
+         machine's CPU, through the engine alone and through the server (one robot on a gRPC \
+         stream over loopback, one 224x224 view resized by the server). Total run {:.0} s.\n\n",
         o.episodes,
         o.backbone_steps,
         pretrain_s,
@@ -323,11 +332,11 @@ fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> 
         o.closed_loop_episodes,
         total_s
     ));
-    s.push_str("| head | valid fraction | left / right (all samples) | modes covered | balance (TV) | excursion \\|a\\|/A | closed-loop success | collisions | inference Hz | train s | final loss |\n");
-    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|\n");
+    s.push_str("| head | valid fraction | left / right (all samples) | modes covered | balance (TV) | excursion \\|a\\|/A | closed-loop success | collisions | engine Hz | server Hz | train s | final loss |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for h in r {
         s.push_str(&format!(
-            "| {} | {:.3} | {:.3} / {:.3} | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.0} | {:.0} | {:.4} |\n",
+            "| {} | {:.3} | {:.3} / {:.3} | {} | {:.3} | {:.2} | {:.3} | {:.3} | {:.0} | {:.0} | {:.0} | {:.4} |\n",
             h.name,
             h.metrics.valid_fraction,
             h.metrics.left,
@@ -338,6 +347,7 @@ fn report(o: &ReproOptions, r: &[HeadResult], pretrain_s: f64, total_s: f64) -> 
             h.closed_loop.success,
             h.closed_loop.collision,
             h.hz,
+            h.server_hz,
             h.train_s,
             h.final_loss
         ));
