@@ -86,7 +86,7 @@ for path in sys.argv[1:]:
     assert re.search(r"(?m)^USER (?!0\b|root\b)\S+", final), f"{path}: runtime must not run as root"
     assert re.search(r"(?m)^EXPOSE 50051 8080 8000$", final), f"{path}: EXPOSE 50051 8080 8000"
     assert re.search(r"(?m)^HEALTHCHECK .*/readyz", final), f"{path}: HEALTHCHECK on /readyz"
-    assert "init-demo" in text and "/models/default" in final, f"{path}: built-in model"
+    assert "export-default /" in text and "/models/default" in final, f"{path}: built-in model"
     assert "--locked" in text and "cargo build --release" in text, f"{path}: locked release build"
     assert ("--features cuda" in text) == path.endswith(".cuda"), f"{path}: cuda feature"
     assert re.search(r'ENTRYPOINT \["/usr/local/bin/docker-entrypoint.sh"\]', final), path
@@ -94,6 +94,20 @@ print("Dockerfiles: multi-stage, non-root, ports, /readyz health check, default 
 PY
 }
 check "Dockerfiles: stages, user, ports, health check, model" dockerfile_expect
+# The binary embeds assets/default-model (src/engine/builtin.rs): the build context must keep its
+# safetensors although it drops every other one (the last matching .dockerignore line wins).
+dockerignore_expect() {
+  "$bin/python" - ../.dockerignore <<'PY'
+import sys
+lines = [l.strip() for l in open(sys.argv[1]) if l.strip() and not l.startswith("#")]
+keep = "!assets/default-model/*.safetensors"
+assert keep in lines, f"{sys.argv[1]}: {keep} missing"
+if "*.safetensors" in lines:
+    assert lines.index(keep) > lines.index("*.safetensors"), "the exception must come after *.safetensors"
+print(".dockerignore keeps the embedded model")
+PY
+}
+check ".dockerignore keeps the built-in model's weights" dockerignore_expect
 
 # Compose: the v2 CLI's own parser and schema, default and gpu profile.
 compose=("$bin/docker-compose" -f docker-compose.yml)
