@@ -461,6 +461,7 @@ fn the_default_model_loads_and_answers_with_both_heads() {
     )
     .unwrap();
     assert_eq!(e.metadata().default_head, "cimle");
+    assert_eq!(e.metadata().robot, "point2d");
     let mut obs = e.example_observation();
     obs.state = vec![0.5, 0.1];
     obs.images.insert(

@@ -134,6 +134,6 @@ pub struct ModelMetadata {
     pub state_dim: usize,
     pub max_prompt_tokens: usize,
     pub max_flow_steps: u32,
-    /// Robot preset of the checkpoint ("droid", "libero", or "generic").
+    /// Robot preset of the checkpoint ("droid", "libero", "generic" or "point2d").
     pub robot: String,
 }

@@ -13,7 +13,7 @@ pub const MODEL_SLOTS: [&str; 3] = ["base_0_rgb", "left_wrist_0_rgb", "right_wri
 
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RobotPreset {
-    /// "droid", "libero" or "generic".
+    /// "droid", "libero", "generic" or "point2d".
     pub name: String,
     /// `(client key, model slot)`, in slot order.
     pub cameras: Vec<(String, String)>,
@@ -92,7 +92,10 @@ impl RobotPreset {
             "generic" => Ok(Self::generic(&MODEL_SLOTS, 0, 0)),
             // The miniature task's point robot (`imle-vla mini-task`): one camera, (x, y) in,
             // target (x, y) out.
-            "point2d" => Ok(Self::generic(&["base_0_rgb"], 2, 2)),
+            "point2d" => Ok(Self {
+                name: "point2d".into(),
+                ..Self::generic(&["base_0_rgb"], 2, 2)
+            }),
             other => Err(PreprocessError::new(format!(
                 "unknown robot preset `{other}`; expected one of: droid, libero, generic, point2d"
             ))),
