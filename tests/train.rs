@@ -344,6 +344,18 @@ fn lerobot_round_trip_clamps_chunks_at_episode_end() {
     assert!(err.contains("info.json"), "{err}");
 }
 
+/// One request through the engine as a batch of one.
+fn infer_one(
+    e: &Engine,
+    obs: &imle_vla::engine::Observation,
+    p: &InferParams,
+) -> imle_vla::engine::InferResult {
+    e.infer_batch(vec![e.prepare(obs, p).unwrap()])
+        .pop()
+        .unwrap()
+        .unwrap()
+}
+
 fn ffmpeg_installed() -> bool {
     std::process::Command::new("ffmpeg")
         .arg("-version")
@@ -433,11 +445,7 @@ fn a_trained_head_file_serves_as_the_cimle_head() {
             noise: NoiseSource::Seed(3),
             ..Default::default()
         };
-        let r = e
-            .infer_batch(vec![e.prepare(&obs, &p).unwrap()])
-            .pop()
-            .unwrap()
-            .unwrap();
+        let r = infer_one(&e, &obs, &p);
         assert_eq!(r.actions.len(), 16 * 2);
         assert!(r.actions.iter().all(|x| x.is_finite()));
         r.actions
@@ -479,11 +487,7 @@ fn the_default_model_loads_and_answers_with_both_heads() {
             noise: NoiseSource::Seed(1),
             ..Default::default()
         };
-        let r = e
-            .infer_batch(vec![e.prepare(&obs, &p).unwrap()])
-            .pop()
-            .unwrap()
-            .unwrap();
+        let r = infer_one(&e, &obs, &p);
         assert_eq!((r.horizon, r.action_dim), (16, 2));
         // Actions are positions in the unit square (unnormalised with the shipped stats).
         assert!(

@@ -245,14 +245,14 @@ pub fn frequency(engine: &Engine, head: &str, iters: usize) -> Result<f64> {
 /// Requests per second of one head through the server: an in-process server on loopback, one
 /// robot on its own gRPC `Infer` stream, one request at a time (the load generator's request:
 /// one 224x224 view, resized by the server), for `seconds` after a warm-up.
-pub fn server_frequency(engine: Engine, head: &str, seconds: f64) -> Result<f64> {
+pub fn server_frequency(engine: std::sync::Arc<Engine>, head: &str, seconds: f64) -> Result<f64> {
     use crate::serve::batcher::BatcherConfig;
     use crate::serve::loadgen::{run_suite, LoadConfig};
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
     let reports = runtime.block_on(run_suite(
-        std::sync::Arc::new(engine),
+        engine,
         BatcherConfig::default(),
         &[1],
         LoadConfig {

@@ -190,7 +190,11 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
     for (name, file, train_s, loss) in &trained {
         let head_path = model.join(file);
         let is_flow = name == "flow";
-        let engine = eval::engine_with(&model, (!is_flow).then_some(head_path.as_path()))?;
+        // One engine per head, shared by the samples, the closed loop and the server.
+        let engine = std::sync::Arc::new(eval::engine_with(
+            &model,
+            (!is_flow).then_some(head_path.as_path()),
+        )?);
         let expert = Checkpoint::open(&head_path, &cfg, Some(Part::Head))?.expert(
             &cfg,
             DType::F32,
@@ -218,11 +222,7 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
         let engine_head = if is_flow { "flow" } else { "cimle" };
         let cl = eval::closed_loop(&engine, engine_head, o.closed_loop_episodes, 8, 48, 99)?;
         let hz = eval::frequency(&engine, engine_head, 40)?;
-        let server_hz = eval::server_frequency(
-            eval::engine_with(&model, (!is_flow).then_some(head_path.as_path()))?,
-            engine_head,
-            4.0,
-        )?;
+        let server_hz = eval::server_frequency(engine.clone(), engine_head, 4.0)?;
         eprintln!(
             "      {name}: valid {:.3}, left {:.3} right {:.3}, success {:.3}, {:.0} Hz (server {:.0} Hz)",
             metrics.valid_fraction, metrics.left, metrics.right, cl.success, hz, server_hz
