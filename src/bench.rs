@@ -196,6 +196,46 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             m.flow.expert().velocity(&ctx, &noise, &cond)?;
             Ok(())
         })?;
+        // The fused CPU attention against candle's ops, interleaved (the engine uses the fused
+        // one where `fused_attention::applies`).
+        let switch = |on: bool| crate::model::fused_attention::set_enabled(on);
+        let ((fu_bb, _), (ops_bb, _)) = time_pair(
+            opts,
+            || {
+                switch(true);
+                m.backbone.prefix(&inp, false)?;
+                Ok(())
+            },
+            || {
+                switch(false);
+                let r = m.backbone.prefix(&inp, false).map(|_| ());
+                switch(true);
+                Ok(r?)
+            },
+        )?;
+        let ((fu_st, _), (ops_st, _)) = time_pair(
+            opts,
+            || {
+                switch(true);
+                m.flow.expert().velocity(&ctx, &noise, &cond)?;
+                Ok(())
+            },
+            || {
+                switch(false);
+                let r = m.flow.expert().velocity(&ctx, &noise, &cond).map(|_| ());
+                switch(true);
+                Ok(r?)
+            },
+        )?;
+        for (what, fused, ops) in [("backbone", fu_bb, ops_bb), ("expert_step", fu_st, ops_st)] {
+            println!(
+                "bench config={} batch={b} attention=fused_vs_candle part={what} fused_ms={:.3} candle_ms={:.3} speedup={:.3}",
+                m.name,
+                fused * 1e3,
+                ops * 1e3,
+                ops / fused
+            );
+        }
         let mut head_times = Vec::new();
         for (name, head) in [
             ("flow10", &m.flow as &dyn ActionHead),

@@ -191,7 +191,26 @@ fn drop_empty_env() {
     }
 }
 
+/// Keep freed memory in the process instead of handing it back to the kernel after every
+/// tensor. glibc returns blocks above 128 KiB (mmap) and trims the heap top after large frees, so
+/// each forward pass of a small model page-faults in fresh zeroed pages for every activation;
+/// on the `tiny` model that was a third of a batch's time. The cost is that up to 512 MiB of
+/// freed memory stays mapped.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets allocator parameters; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_memory() {}
+
 fn main() -> anyhow::Result<()> {
+    keep_freed_memory();
     drop_empty_env();
     let cli = Cli::parse();
     init_logs(cli.log_format);

@@ -3,6 +3,8 @@
 
 use candle_core::{DType, Device, Result, Tensor, D};
 
+use super::fused_attention::{self, KeySet};
+
 /// Logit offset of masked keys, the value the reference implementations add (a finite number, so
 /// a fully masked row softmaxes to uniform instead of NaN, exactly as theirs does).
 pub const MASKED_LOGIT: f32 = -2.381_976_3e38;
@@ -239,8 +241,43 @@ impl PrefixCache {
 ///
 /// `q`: `[R, Hq, Ts, hd]`; `k_s`, `v_s`: `[R, Hkv, Ts, hd]`; the cache holds `Bo` observations and
 /// suffix rows `o*rows_per_obs .. (o+1)*rows_per_obs` belong to observation `o`. The cache is
-/// read through a regrouping of the queries, never copied per row. Returns `[R, Ts, Hq*hd]`.
+/// read through a regrouping of the queries, never copied per row. `valid_len` is the number of
+/// valid (packed, leading) prefix keys per observation, the ones `key_bias` leaves open. On the
+/// CPU in f32 at inference this runs as one fused pass (`fused_attention`); otherwise, and
+/// whenever gradients are tracked, as candle ops. Returns `[R, Ts, Hq*hd]`.
+#[allow(clippy::too_many_arguments)]
 pub fn attention_with_prefix(
+    q: &Tensor,
+    k_s: &Tensor,
+    v_s: &Tensor,
+    cache: &LayerKv,
+    key_bias: &Tensor,
+    valid_len: &[usize],
+    rows_per_obs: usize,
+    scale: f64,
+) -> Result<Tensor> {
+    let sets = [
+        KeySet {
+            k: &cache.k,
+            v: &cache.v,
+            valid: Some(valid_len),
+            rows_per_key_row: rows_per_obs,
+        },
+        KeySet {
+            k: k_s,
+            v: v_s,
+            valid: None,
+            rows_per_key_row: 1,
+        },
+    ];
+    if fused_attention::applies(q, &sets) {
+        return fused_attention::attention(q, &sets, scale);
+    }
+    attention_with_prefix_ops(q, k_s, v_s, cache, key_bias, rows_per_obs, scale)
+}
+
+/// `attention_with_prefix` as candle ops (any device or dtype, with autograd).
+pub fn attention_with_prefix_ops(
     q: &Tensor,
     k_s: &Tensor,
     v_s: &Tensor,

@@ -18,7 +18,7 @@ const MIN_PAR_ELEMS: usize = 16 * 1024;
 // The coefficients are Cephes' as published; f32 rounds the last digits.
 #[allow(clippy::excessive_precision)]
 #[inline(always)]
-fn exp_approx(x: f32) -> f32 {
+pub(super) fn exp_approx(x: f32) -> f32 {
     // Cephes expf: 2^n * p(r) with r = x - n ln2 split in two parts for accuracy.
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     const C1: f32 = 0.693_359_4;
@@ -78,7 +78,7 @@ macro_rules! multiversion {
 const LANES: usize = 8;
 
 #[inline(always)]
-fn lane_max(v: &[f32]) -> f32 {
+pub(super) fn lane_max(v: &[f32]) -> f32 {
     let mut acc = [f32::NEG_INFINITY; LANES];
     let chunks = v.chunks_exact(LANES);
     let rest = chunks.remainder();
@@ -95,7 +95,7 @@ fn lane_max(v: &[f32]) -> f32 {
 }
 
 #[inline(always)]
-fn lane_sum(v: &[f32]) -> f32 {
+pub(super) fn lane_sum(v: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let chunks = v.chunks_exact(LANES);
     let rest = chunks.remainder();

@@ -3,6 +3,7 @@
 
 pub mod attention;
 pub mod config;
+pub mod fused_attention;
 pub mod gemma;
 pub mod heads;
 pub mod kernels;

@@ -8,6 +8,7 @@ use super::attention::{
     attention, attention_with_prefix, Bias, LayerKv, PrefixCache, RotaryTable, MASKED_LOGIT,
 };
 use super::config::Pi05Config;
+use super::fused_attention::{self, KeySet};
 use super::gemma::{GemmaLayer, LayerModulation};
 use super::layers::{swish, AdaRmsNorm, Linear, Modulation, RmsNorm};
 use super::siglip::SiglipVision;
@@ -173,13 +174,23 @@ impl Pi05Backbone {
             if li == last && !with_output {
                 break;
             }
-            let a = attention(
-                &qkv.q,
-                &qkv.k,
-                &qkv.v,
-                Bias::Keys(&key_bias),
-                layer.attn_scale(),
-            )?;
+            let own = [KeySet {
+                k: &qkv.k,
+                v: &qkv.v,
+                valid: Some(&valid_len),
+                rows_per_key_row: 1,
+            }];
+            let a = if fused_attention::applies(&qkv.q, &own) {
+                fused_attention::attention(&qkv.q, &own, layer.attn_scale())?
+            } else {
+                attention(
+                    &qkv.q,
+                    &qkv.k,
+                    &qkv.v,
+                    Bias::Keys(&key_bias),
+                    layer.attn_scale(),
+                )?
+            };
             x = layer.finish(&x, &a, None)?;
         }
         let hidden = if with_output {
@@ -397,6 +408,7 @@ impl ActionExpert {
                 &qkv.v,
                 &ctx.cache.layers[i],
                 &ctx.cache.key_bias,
+                &ctx.cache.valid_len,
                 ctx.rows_per_obs,
                 layer.attn_scale(),
             )?;

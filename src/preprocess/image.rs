@@ -3,7 +3,6 @@
 
 use std::io::Cursor;
 
-use image::imageops::FilterType;
 use image::{ImageFormat, ImageReader, Limits};
 
 /// Re-exported so callers can name it as `preprocess::image::RgbImage`, where a bare `image::`
@@ -139,7 +138,8 @@ pub fn resize_with_pad_geometry(
 ///
 /// Resampling: PIL's BILINEAR is a triangle kernel whose support is widened by the scale factor
 /// when downscaling (antialiased), with sample centres at `(i + 0.5) * scale` and the window
-/// clipped and renormalised at the borders. `image`'s `FilterType::Triangle` is the same kernel,
+/// clipped and renormalised at the borders. `image`'s `FilterType::Triangle` (which
+/// `resample::resize_triangle` reproduces byte for byte, faster) is the same kernel,
 /// the same scaled support, the same centres and the same border renormalisation, so the weights
 /// agree. They differ only in arithmetic: PIL runs the horizontal pass first with 22-bit
 /// fixed-point weights and rounds the intermediate to uint8; `image` runs the vertical pass first
@@ -159,7 +159,7 @@ pub fn resize_with_pad(img: &RgbImage, height: u32, width: u32) -> RgbImage {
         return RgbImage::new(width, height);
     }
     let (rh, rw, top, left) = resize_with_pad_geometry(cur_height, cur_width, height, width);
-    let resized = image::imageops::resize(img, rw, rh, FilterType::Triangle);
+    let resized = super::resample::resize_triangle(img, rw, rh);
     let mut out = RgbImage::new(width, height); // zero-initialised: black padding
     image::imageops::replace(&mut out, &resized, left as i64, top as i64);
     out

@@ -8,6 +8,7 @@ pub mod error;
 pub mod image;
 pub mod norm_stats;
 pub mod prompt;
+pub mod resample;
 pub mod robot;
 pub mod tokenizer;
 

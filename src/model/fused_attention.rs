@@ -1,0 +1,405 @@
+//! Softmax attention in one pass over the keys, for inference on the CPU in f32.
+//!
+//! The candle path (`attention::attention_with_prefix`) builds the logits, the bias, the joined
+//! softmax input, the probabilities and two narrowed copies of them as separate tensors: on small
+//! models (the `tiny` configuration's expert: 8 heads of 16 over ~100 keys) that allocation and
+//! the per-op dispatch cost several times the arithmetic, and they grow with every row of a batch.
+//! Here each query's logits live in one reused buffer, masked keys are skipped rather than scored
+//! (their weight is exactly 0 either way), and the output is written in place, `[R, T, Hq*hd]`.
+//!
+//! Every query is computed by one thread, over its own keys, in a fixed order, so a row's result
+//! does not depend on what else is in the batch or how the work is split. Inference only: nothing
+//! here records a backward pass, so `applies` refuses tensors that track gradients.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use candle_core::{CpuStorage, DType, Layout, Result, Storage, Tensor};
+use rayon::prelude::*;
+
+use super::kernels::{exp_approx, lane_max, lane_sum};
+
+/// Multiply-adds handed to one rayon task: enough to amortise waking a thread (~10 us).
+const TASK_MACS: usize = 256 * 1024;
+
+/// One set of keys and values the queries attend to, `[Bk, Hkv, S, hd]` each. Query row `r` reads
+/// key row `r / rows_per_key_row`, and of it only the first `valid[r / rows_per_key_row]` keys
+/// (all `S` when `valid` is `None`).
+pub struct KeySet<'a> {
+    pub k: &'a Tensor,
+    pub v: &'a Tensor,
+    pub valid: Option<&'a [usize]>,
+    pub rows_per_key_row: usize,
+}
+
+/// Process-wide switch, on by default; off sends everything down the candle path (so `bench`
+/// can time both side by side).
+static ENABLED: AtomicBool = AtomicBool::new(true);
+
+pub fn set_enabled(on: bool) {
+    ENABLED.store(on, Ordering::Relaxed);
+}
+
+/// Whether `attention` takes these inputs (CPU, f32, small heads, no gradient tracking).
+pub fn applies(q: &Tensor, sets: &[KeySet]) -> bool {
+    if !ENABLED.load(Ordering::Relaxed) {
+        return false;
+    }
+    let f32_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op();
+    f32_cpu(q)
+        && q.dims().len() == 4
+        && HEAD_DIMS.contains(&q.dims()[3])
+        && sets.iter().all(|s| f32_cpu(s.k) && f32_cpu(s.v))
+}
+
+fn cpu_f32<'a>(s: &'a Storage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (Storage::Cpu(CpuStorage::F32(d)), Some((a, b))) => Ok(&d[a..b]),
+        _ => candle_core::bail!("fused attention: {what} must be a contiguous f32 CPU tensor"),
+    }
+}
+
+/// A key set ready for the kernel: keys transposed to `[Bk, Hkv, hd, S]` (so one query's logits
+/// over all keys are a sum of `hd` vectorised rows), values as they are.
+struct Keys<'a> {
+    kt: Vec<f32>,
+    v: &'a [f32],
+    /// Keys per row of `v`, and per transposed row of `kt` (rounded up to `KEY_BLOCK`).
+    s: usize,
+    st: usize,
+    valid: Vec<usize>,
+    per: usize,
+}
+
+struct Ctx<'a> {
+    q: &'a [f32],
+    sets: Vec<Keys<'a>>,
+    t: usize,
+    hq: usize,
+    hkv: usize,
+    hd: usize,
+    n_rep: usize,
+    keys_max: usize,
+    scale: f32,
+}
+
+/// `softmax(q k^T * scale) v` over the concatenation of the key sets, for `q` `[R, Hq, T, hd]`
+/// (query heads `g*n_rep .. (g+1)*n_rep` share KV head `g`). Returns `[R, T, Hq*hd]`.
+pub fn attention(q: &Tensor, sets: &[KeySet], scale: f64) -> Result<Tensor> {
+    let (r, hq, t, hd) = q.dims4()?;
+    let q = q.contiguous()?;
+    let (q_storage, q_layout) = q.storage_and_layout();
+    let q_data = cpu_f32(&q_storage, q_layout, "queries")?;
+    let mut hkv = 0;
+    let contiguous = sets
+        .iter()
+        .map(|s| Ok((s.k.contiguous()?, s.v.contiguous()?)))
+        .collect::<Result<Vec<_>>>()?;
+    let guards: Vec<_> = contiguous
+        .iter()
+        .map(|(k, v)| (k.storage_and_layout(), v.storage_and_layout()))
+        .collect();
+    let mut prepared = Vec::with_capacity(sets.len());
+    for (set, ((ks, kl), (vs, vl))) in sets.iter().zip(&guards) {
+        let (bk, h, s, d) = set.k.dims4()?;
+        if set.v.dims4()? != (bk, h, s, d) || d != hd || hq % h != 0 {
+            candle_core::bail!(
+                "fused attention: keys {:?}, values {:?} do not fit queries {:?}",
+                set.k.dims(),
+                set.v.dims(),
+                q.dims()
+            );
+        }
+        if hkv != 0 && h != hkv {
+            candle_core::bail!("fused attention: key sets disagree on the number of KV heads");
+        }
+        hkv = h;
+        if set.rows_per_key_row == 0 || bk * set.rows_per_key_row != r {
+            candle_core::bail!(
+                "fused attention: {r} query rows for {bk} key rows x {}",
+                set.rows_per_key_row
+            );
+        }
+        let valid = match set.valid {
+            Some(v) if v.len() == bk && v.iter().all(|&n| n <= s) => v.to_vec(),
+            Some(v) => candle_core::bail!("fused attention: valid lengths {v:?} for {bk} x {s}"),
+            None => vec![s; bk],
+        };
+        let k = cpu_f32(ks, kl, "keys")?;
+        // Transposed rows padded to whole key blocks (the padding scores 0 and is never read).
+        let st = s.div_ceil(KEY_BLOCK) * KEY_BLOCK;
+        let mut kt = vec![0f32; bk * h * hd * st];
+        for (bh, (src, dst)) in k.chunks(s * hd).zip(kt.chunks_mut(st * hd)).enumerate() {
+            for j in 0..valid[bh / h] {
+                for (dd, &x) in src[j * hd..(j + 1) * hd].iter().enumerate() {
+                    dst[dd * st + j] = x;
+                }
+            }
+        }
+        prepared.push(Keys {
+            kt,
+            v: cpu_f32(vs, vl, "values")?,
+            s,
+            st,
+            valid,
+            per: set.rows_per_key_row,
+        });
+    }
+    if hkv == 0 {
+        candle_core::bail!("fused attention: no keys");
+    }
+    let keys_max = prepared
+        .iter()
+        .map(|k| k.valid.iter().copied().max().unwrap_or(0))
+        .sum::<usize>();
+    let ctx = Ctx {
+        q: q_data,
+        sets: prepared,
+        t,
+        hq,
+        hkv,
+        hd,
+        n_rep: hq / hkv,
+        keys_max,
+        scale: scale as f32,
+    };
+    let width = hq * hd;
+    let mut out = vec![0f32; r * t * width];
+    // Rows of the output `[R*T, Hq*hd]` per task, from the work one row costs (QK and PV).
+    let row_macs = (2 * hq * keys_max * hd).max(1);
+    let rows_per_task = (TASK_MACS / row_macs).max(1);
+    if out.len() <= rows_per_task * width {
+        attend_rows(&ctx, 0, &mut out);
+    } else {
+        out.par_chunks_mut(rows_per_task * width)
+            .enumerate()
+            .for_each(|(i, chunk)| attend_rows(&ctx, i * rows_per_task, chunk));
+    }
+    drop(guards);
+    Tensor::from_vec(out, (r, t, width), q.device())
+}
+
+/// Keys scored together: one 8-lane register of logits.
+const KEY_BLOCK: usize = 8;
+
+/// The head dimensions with a kernel (each unrolled at compile time, so a query and its output
+/// accumulator stay in registers). Larger heads (pi0.5's own are 256) keep the candle path, where
+/// gemm's blocked products win; the choice depends only on the model's shape, never on the batch,
+/// so batching cannot move a request from one path to the other.
+const HEAD_DIMS: [usize; 4] = [8, 16, 32, 64];
+
+fn attend_rows(ctx: &Ctx<'_>, first: usize, out: &mut [f32]) {
+    match ctx.hd {
+        8 => attend_rows_hd::<8>(ctx, first, out),
+        16 => attend_rows_hd::<16>(ctx, first, out),
+        32 => attend_rows_hd::<32>(ctx, first, out),
+        64 => attend_rows_hd::<64>(ctx, first, out),
+        _ => unreachable!("`applies` admits only HEAD_DIMS"),
+    }
+}
+
+fn attend_rows_hd<const HD: usize>(ctx: &Ctx<'_>, first: usize, out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { attend_rows_avx2::<HD>(ctx, first, out) };
+        }
+    }
+    attend_rows_body::<HD>(ctx, first, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn attend_rows_avx2<const HD: usize>(ctx: &Ctx<'_>, first: usize, out: &mut [f32]) {
+    attend_rows_body::<HD>(ctx, first, out)
+}
+
+/// Output rows `first ..` of `[R*T, Hq*HD]`: for each query, logits over every key set into one
+/// buffer, one softmax, then the weighted sum of the values.
+#[inline(always)]
+fn attend_rows_body<const HD: usize>(ctx: &Ctx<'_>, first: usize, out: &mut [f32]) {
+    // Room for the last set's final key block to spill past its valid keys.
+    let mut logits = vec![0f32; ctx.keys_max + KEY_BLOCK];
+    for (i, orow) in out.chunks_mut(ctx.hq * HD).enumerate() {
+        let flat = first + i;
+        let (row, tt) = (flat / ctx.t, flat % ctx.t);
+        for h in 0..ctx.hq {
+            let g = h / ctx.n_rep;
+            let mut qv = [0f32; HD];
+            qv.copy_from_slice(&ctx.q[((row * ctx.hq + h) * ctx.t + tt) * HD..][..HD]);
+            let mut n = 0;
+            for set in &ctx.sets {
+                let b = row / set.per;
+                let nv = set.valid[b];
+                let kt = &set.kt[(b * ctx.hkv + g) * HD * set.st..][..HD * set.st];
+                for j0 in (0..nv).step_by(KEY_BLOCK) {
+                    let mut acc = [0f32; KEY_BLOCK];
+                    for (d, &qd) in qv.iter().enumerate() {
+                        let k = &kt[d * set.st + j0..][..KEY_BLOCK];
+                        for (a, &kk) in acc.iter_mut().zip(k) {
+                            *a += qd * kk;
+                        }
+                    }
+                    for (dst, a) in logits[n + j0..][..KEY_BLOCK].iter_mut().zip(acc) {
+                        *dst = a * ctx.scale;
+                    }
+                }
+                n += nv;
+            }
+            let o = &mut orow[h * HD..(h + 1) * HD];
+            if n == 0 {
+                o.fill(0.0);
+                continue;
+            }
+            let l = &mut logits[..n];
+            let max = lane_max(l);
+            for x in l.iter_mut() {
+                *x = exp_approx(*x - max);
+            }
+            let inv = 1.0 / lane_sum(l);
+            for x in l.iter_mut() {
+                *x *= inv;
+            }
+            let mut acc = [0f32; HD];
+            let mut n = 0;
+            for set in &ctx.sets {
+                let b = row / set.per;
+                let nv = set.valid[b];
+                let v = &set.v[(b * ctx.hkv + g) * set.s * HD..][..nv * HD];
+                for (&p, vj) in logits[n..n + nv].iter().zip(v.chunks_exact(HD)) {
+                    for (a, &x) in acc.iter_mut().zip(vj) {
+                        *a += p * x;
+                    }
+                }
+                n += nv;
+            }
+            o.copy_from_slice(&acc);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::attention::{
+        attention_with_prefix, attention_with_prefix_ops, LayerKv, MASKED_LOGIT,
+    };
+    use candle_core::{Device, IndexOp, Var};
+
+    struct Case {
+        q: Tensor,
+        k_s: Tensor,
+        v_s: Tensor,
+        cache: LayerKv,
+        bias: Tensor,
+        valid: Vec<usize>,
+    }
+
+    /// Two observations with two suffix rows each; the prefix padded to 7 with garbage keys
+    /// beyond each observation's valid length (masked by the bias, skipped by the kernel).
+    fn case(hq: usize, hkv: usize, hd: usize) -> Case {
+        let dev = Device::Cpu;
+        let (bo, per, p, ts) = (2, 2, 7, 5);
+        let valid = vec![7, 3];
+        let r = |shape: &[usize]| Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
+        let bias: Vec<f32> = valid
+            .iter()
+            .flat_map(|&n| (0..p).map(move |j| if j < n { 0.0 } else { MASKED_LOGIT }))
+            .collect();
+        Case {
+            q: r(&[bo * per, hq, ts, hd]),
+            k_s: r(&[bo * per, hkv, ts, hd]),
+            v_s: r(&[bo * per, hkv, ts, hd]),
+            cache: LayerKv {
+                k: r(&[bo, hkv, p, hd]),
+                v: r(&[bo, hkv, p, hd]),
+            },
+            bias: Tensor::from_vec(bias, (bo, 1, 1, p), &dev).unwrap(),
+            valid,
+        }
+    }
+
+    fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    #[test]
+    fn matches_the_candle_ops_path() {
+        for (hq, hkv, hd) in [(8, 1, 16), (4, 2, 32), (2, 2, 8), (2, 1, 64)] {
+            let c = case(hq, hkv, hd);
+            let scale = (hd as f64).powf(-0.5);
+            let fused =
+                attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, &c.bias, &c.valid, 2, scale)
+                    .unwrap();
+            let ops = attention_with_prefix_ops(&c.q, &c.k_s, &c.v_s, &c.cache, &c.bias, 2, scale)
+                .unwrap();
+            assert_eq!(fused.dims(), ops.dims());
+            // Same sums in another order (gemm blocks the dot products): f32 rounding only.
+            let d = max_abs(&fused, &ops);
+            assert!(d < 1e-5, "hq {hq} hkv {hkv} hd {hd}: differ by {d}");
+        }
+    }
+
+    #[test]
+    fn a_row_gives_the_same_bits_alone_and_in_a_batch() {
+        let c = case(8, 1, 16);
+        let both =
+            attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, &c.bias, &c.valid, 2, 0.25)
+                .unwrap();
+        // Observation 1 alone, its cache cut to its own valid keys.
+        let n = c.valid[1];
+        let alone_cache = LayerKv {
+            k: c.cache.k.i((1..2, .., ..n, ..)).unwrap(),
+            v: c.cache.v.i((1..2, .., ..n, ..)).unwrap(),
+        };
+        let alone_bias = c.bias.i((1..2, .., .., ..n)).unwrap();
+        let alone = attention_with_prefix(
+            &c.q.i(2..4).unwrap(),
+            &c.k_s.i(2..4).unwrap(),
+            &c.v_s.i(2..4).unwrap(),
+            &alone_cache,
+            &alone_bias,
+            &[n],
+            2,
+            0.25,
+        )
+        .unwrap();
+        let a: Vec<f32> = alone.flatten_all().unwrap().to_vec1().unwrap();
+        let b: Vec<f32> = both
+            .i(2..4)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(a == b, "a row's result depends on its batch");
+    }
+
+    #[test]
+    fn gradients_and_large_heads_take_the_candle_path() {
+        let c = case(2, 1, 16);
+        fn set<'a>(k: &'a Tensor, v: &'a Tensor) -> KeySet<'a> {
+            KeySet {
+                k,
+                v,
+                valid: None,
+                rows_per_key_row: 1,
+            }
+        }
+        let q = c.q.clone();
+        assert!(applies(&q, &[set(&c.k_s, &c.v_s)]));
+        let tracked = Var::from_tensor(&q).unwrap();
+        assert!(!applies(tracked.as_tensor(), &[set(&c.k_s, &c.v_s)]));
+        let big = Tensor::zeros((1, 1, 2, 256), DType::F32, &Device::Cpu).unwrap();
+        assert!(!applies(&big, &[set(&big, &big)]));
+    }
+}
