@@ -209,8 +209,21 @@ fn keep_freed_memory() {
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
 fn keep_freed_memory() {}
 
+/// Fix the compute thread count once, as candle would choose it. candle asks for it on every
+/// matrix product, and unless `RAYON_NUM_THREADS` is set the answer comes from reading
+/// `/proc/cpuinfo` (`num_cpus::get_physical`) each time: on the `tiny` model that was ~15% of a
+/// forward pass. Rayon's pool reads the same variable, so both keep agreeing.
+fn pin_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = candle_core::utils::get_num_threads();
+        // Called first thing in `main`, before any other thread exists to read the environment.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     keep_freed_memory();
+    pin_thread_count();
     drop_empty_env();
     let cli = Cli::parse();
     init_logs(cli.log_format);

@@ -181,11 +181,37 @@ pub fn attention(q: &Tensor, sets: &[KeySet], scale: f64) -> Result<Tensor> {
 /// Keys scored together: one 8-lane register of logits.
 const KEY_BLOCK: usize = 8;
 
+/// Query heads of one KV group computed together. They read the same keys and values, so each
+/// load feeds this many independent multiply-add chains (one chain alone would wait on its own
+/// adds' latency). A group with fewer heads pads with zero queries whose results are dropped.
+const QB: usize = 4;
+
 /// The head dimensions with a kernel (each unrolled at compile time, so a query and its output
 /// accumulator stay in registers). Larger heads (pi0.5's own are 256) keep the candle path, where
 /// gemm's blocked products win; the choice depends only on the model's shape, never on the batch,
 /// so batching cannot move a request from one path to the other.
 const HEAD_DIMS: [usize; 4] = [8, 16, 32, 64];
+
+/// `a * b + c`, fused where the CPU has FMA (one rounding), else two operations.
+trait MulAdd {
+    fn mul_add(a: f32, b: f32, c: f32) -> f32;
+}
+
+struct Fused;
+impl MulAdd for Fused {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a.mul_add(b, c)
+    }
+}
+
+struct Separate;
+impl MulAdd for Separate {
+    #[inline(always)]
+    fn mul_add(a: f32, b: f32, c: f32) -> f32 {
+        a * b + c
+    }
+}
 
 fn attend_rows(ctx: &Ctx<'_>, first: usize, out: &mut [f32]) {
     match ctx.hd {
@@ -205,75 +231,104 @@ fn attend_rows_hd<const HD: usize>(ctx: &Ctx<'_>, first: usize, out: &mut [f32])
             return unsafe { attend_rows_avx2::<HD>(ctx, first, out) };
         }
     }
-    attend_rows_body::<HD>(ctx, first, out)
+    #[cfg(target_arch = "aarch64")]
+    {
+        // NEON (with fused multiply-add) is part of the aarch64 baseline.
+        return attend_rows_body::<HD, Fused>(ctx, first, out);
+    }
+    #[allow(unreachable_code)]
+    attend_rows_body::<HD, Separate>(ctx, first, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn attend_rows_avx2<const HD: usize>(ctx: &Ctx<'_>, first: usize, out: &mut [f32]) {
-    attend_rows_body::<HD>(ctx, first, out)
+    attend_rows_body::<HD, Fused>(ctx, first, out)
 }
 
-/// Output rows `first ..` of `[R*T, Hq*HD]`: for each query, logits over every key set into one
-/// buffer, one softmax, then the weighted sum of the values.
+/// Output rows `first ..` of `[R*T, Hq*HD]`: for each group of query heads, logits over every key
+/// set into one buffer per head, one softmax per head, then the weighted sum of the values.
+/// Every output value is summed in a fixed order (over `d` for a logit, over keys for an output).
 #[inline(always)]
-fn attend_rows_body<const HD: usize>(ctx: &Ctx<'_>, first: usize, out: &mut [f32]) {
+fn attend_rows_body<const HD: usize, M: MulAdd>(ctx: &Ctx<'_>, first: usize, out: &mut [f32]) {
     // Room for the last set's final key block to spill past its valid keys.
-    let mut logits = vec![0f32; ctx.keys_max + KEY_BLOCK];
+    let stride = ctx.keys_max + KEY_BLOCK;
+    let mut logits = vec![0f32; QB * stride];
     for (i, orow) in out.chunks_mut(ctx.hq * HD).enumerate() {
         let flat = first + i;
         let (row, tt) = (flat / ctx.t, flat % ctx.t);
-        for h in 0..ctx.hq {
-            let g = h / ctx.n_rep;
-            let mut qv = [0f32; HD];
-            qv.copy_from_slice(&ctx.q[((row * ctx.hq + h) * ctx.t + tt) * HD..][..HD]);
-            let mut n = 0;
-            for set in &ctx.sets {
-                let b = row / set.per;
-                let nv = set.valid[b];
-                let kt = &set.kt[(b * ctx.hkv + g) * HD * set.st..][..HD * set.st];
-                for j0 in (0..nv).step_by(KEY_BLOCK) {
-                    let mut acc = [0f32; KEY_BLOCK];
-                    for (d, &qd) in qv.iter().enumerate() {
-                        let k = &kt[d * set.st + j0..][..KEY_BLOCK];
-                        for (a, &kk) in acc.iter_mut().zip(k) {
-                            *a += qd * kk;
+        for g in 0..ctx.hkv {
+            let group_end = (g + 1) * ctx.n_rep;
+            for h0 in (g * ctx.n_rep..group_end).step_by(QB) {
+                let nq = (group_end - h0).min(QB);
+                let mut qv = [[0f32; HD]; QB];
+                for (qi, q) in qv.iter_mut().enumerate().take(nq) {
+                    q.copy_from_slice(&ctx.q[((row * ctx.hq + h0 + qi) * ctx.t + tt) * HD..][..HD]);
+                }
+                let mut n = 0;
+                for set in &ctx.sets {
+                    let b = row / set.per;
+                    let nv = set.valid[b];
+                    let kt = &set.kt[(b * ctx.hkv + g) * HD * set.st..][..HD * set.st];
+                    for j0 in (0..nv).step_by(KEY_BLOCK) {
+                        let mut acc = [[0f32; KEY_BLOCK]; QB];
+                        for d in 0..HD {
+                            let k = &kt[d * set.st + j0..][..KEY_BLOCK];
+                            for (a, q) in acc.iter_mut().zip(&qv) {
+                                for (x, &kk) in a.iter_mut().zip(k) {
+                                    *x = M::mul_add(q[d], kk, *x);
+                                }
+                            }
+                        }
+                        for (qi, a) in acc.iter().enumerate() {
+                            let dst = &mut logits[qi * stride + n + j0..][..KEY_BLOCK];
+                            for (x, &v) in dst.iter_mut().zip(a) {
+                                *x = v * ctx.scale;
+                            }
                         }
                     }
-                    for (dst, a) in logits[n + j0..][..KEY_BLOCK].iter_mut().zip(acc) {
-                        *dst = a * ctx.scale;
+                    n += nv;
+                }
+                for qi in 0..nq {
+                    let l = &mut logits[qi * stride..qi * stride + n];
+                    if n == 0 {
+                        continue;
+                    }
+                    let max = lane_max(l);
+                    for x in l.iter_mut() {
+                        *x = exp_approx(*x - max);
+                    }
+                    let inv = 1.0 / lane_sum(l);
+                    for x in l.iter_mut() {
+                        *x *= inv;
                     }
                 }
-                n += nv;
-            }
-            let o = &mut orow[h * HD..(h + 1) * HD];
-            if n == 0 {
-                o.fill(0.0);
-                continue;
-            }
-            let l = &mut logits[..n];
-            let max = lane_max(l);
-            for x in l.iter_mut() {
-                *x = exp_approx(*x - max);
-            }
-            let inv = 1.0 / lane_sum(l);
-            for x in l.iter_mut() {
-                *x *= inv;
-            }
-            let mut acc = [0f32; HD];
-            let mut n = 0;
-            for set in &ctx.sets {
-                let b = row / set.per;
-                let nv = set.valid[b];
-                let v = &set.v[(b * ctx.hkv + g) * set.s * HD..][..nv * HD];
-                for (&p, vj) in logits[n..n + nv].iter().zip(v.chunks_exact(HD)) {
-                    for (a, &x) in acc.iter_mut().zip(vj) {
-                        *a += p * x;
+                let mut acc = [[0f32; HD]; QB];
+                let mut n = 0;
+                for set in &ctx.sets {
+                    let b = row / set.per;
+                    let nv = set.valid[b];
+                    let v = &set.v[(b * ctx.hkv + g) * set.s * HD..][..nv * HD];
+                    for (j, vj) in v.chunks_exact(HD).enumerate() {
+                        for (qi, a) in acc.iter_mut().enumerate() {
+                            let p = logits[qi * stride + n + j];
+                            for (x, &vv) in a.iter_mut().zip(vj) {
+                                *x = M::mul_add(p, vv, *x);
+                            }
+                        }
+                    }
+                    n += nv;
+                }
+                for (qi, a) in acc.iter().enumerate().take(nq) {
+                    // No keys at all (not reachable from the model) leaves zeros.
+                    let o = &mut orow[(h0 + qi) * HD..][..HD];
+                    if n == 0 {
+                        o.fill(0.0);
+                    } else {
+                        o.copy_from_slice(a);
                     }
                 }
-                n += nv;
             }
-            o.copy_from_slice(&acc);
         }
     }
 }
