@@ -175,9 +175,9 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
         };
         let noise = Tensor::randn(0f32, 1.0, (b, h, d), &dev)?.to_dtype(m.backbone.dtype())?;
 
-        // One prefix pass over the batch, against the engine's default on the CPU: passes of at
-        // most `group` valid positions (interleaved, so the two compare fairly).
-        let group = crate::engine::DEFAULT_PREFIX_GROUP_TOKENS;
+        // One prefix pass over the batch (the engine's default), against passes of at most
+        // `group` valid positions (interleaved, so the two compare fairly).
+        let group = crate::engine::COMPARED_PREFIX_GROUP_TOKENS;
         let ((bb_med, bb_p99), (gr_med, gr_p99)) = time_pair(
             opts,
             || {
@@ -241,9 +241,9 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             ("flow10", &m.flow as &dyn ActionHead),
             ("cimle", &m.cimle as &dyn ActionHead),
         ] {
-            // As the engine runs a request: grouped prefix, then the head over the cache.
+            // As the engine runs a request: one prefix pass, then the head over the cache.
             let (med, p99) = time(opts, || {
-                let cache = m.backbone.prefix_grouped(&inp, group)?;
+                let cache = m.backbone.prefix(&inp, false)?.cache;
                 let c = head.expert().suffix_context(&cache, 1)?;
                 head.sample(&c, &noise, None)?
                     .to_dtype(DType::F32)?
@@ -281,7 +281,7 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             step_med * 1e3
         );
         let ratio = head_times[0] / head_times[1];
-        let bound = (gr_med + 10.0 * step_med) / (gr_med + step_med);
+        let bound = (bb_med + 10.0 * step_med) / (bb_med + step_med);
         println!(
             "bench config={} batch={b} cimle_over_flow10_hz={:.3} bound={:.3} ratio_over_bound={:.3}",
             m.name,

@@ -85,7 +85,7 @@ pub struct ServeArgs {
     #[arg(long, env = "IMLE_VLA_CPU")]
     pub cpu: bool,
     /// Most valid prefix positions per backbone pass; bigger batches run their prefix in
-    /// several passes (0: always one) [default: 1024 on the CPU, one pass on a GPU].
+    /// several passes (0: always one) [default: one pass].
     #[arg(long, env = "IMLE_VLA_PREFIX_GROUP_TOKENS")]
     pub prefix_group_tokens: Option<usize>,
     /// Address to listen on [default: 0.0.0.0].

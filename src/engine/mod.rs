@@ -47,15 +47,16 @@ pub struct EngineOptions {
     /// Run on the CPU even in a CUDA build.
     pub force_cpu: bool,
     /// Most valid prefix positions per backbone pass (`Pi05Backbone::prefix_grouped`); a batch
-    /// with more runs its prefix in several passes. `None`: `DEFAULT_PREFIX_GROUP_TOKENS` on the
-    /// CPU, one pass on a GPU; 0: one pass.
+    /// with more runs its prefix in several passes. `None` or 0: one pass for the whole batch.
     pub prefix_group_tokens: Option<usize>,
 }
 
-/// On 2 CPU cores a prefix pass is compute-bound beyond about one observation of a DROID-sized
-/// model (552 positions): larger passes only grow the working set (measured with `imle-vla
-/// bench`, backbone rows: 122.9 ms at batch 1 against 128.4 ms per row at batch 8).
-pub const DEFAULT_PREFIX_GROUP_TOKENS: usize = 1024;
+/// Valid prefix positions per pass that `imle-vla bench` compares one pass against. Passes of
+/// about one DROID-sized observation (552 positions) were faster on 2 cores while attention
+/// materialised its logits (batch-8 backbone 1056 ms grouped against 1194 ms in one pass); with
+/// the fused CPU attention one pass is as fast or faster (871 against 923 ms; MKL 473 against
+/// 645 ms: docs/bench-results-fused.txt), so the engine now runs one pass unless told otherwise.
+pub const COMPARED_PREFIX_GROUP_TOKENS: usize = 1024;
 
 /// A prepared request: validated, preprocessed, ready for the model. Opaque to transports.
 pub struct PreparedRequest {
@@ -237,10 +238,8 @@ impl Engine {
             },
             metadata,
             prefix_group_tokens: match opts.prefix_group_tokens {
-                Some(0) => usize::MAX,
+                Some(0) | None => usize::MAX,
                 Some(n) => n,
-                None if device.is_cpu() => DEFAULT_PREFIX_GROUP_TOKENS,
-                None => usize::MAX,
             },
             device,
         })
