@@ -128,7 +128,9 @@ pub fn attention(q: &Tensor, sets: &[KeySet], scale: f64) -> Result<Tensor> {
         // Transposed rows padded to whole key blocks (the padding scores 0 and is never read).
         let st = s.div_ceil(KEY_BLOCK) * KEY_BLOCK;
         let mut kt = vec![0f32; bk * h * hd * st];
-        for (bh, (src, dst)) in k.chunks(s * hd).zip(kt.chunks_mut(st * hd)).enumerate() {
+        // `max(1)`: a set without keys has nothing to transpose (and chunks of 0 would panic).
+        let (src_rows, dst_rows) = ((s * hd).max(1), (st * hd).max(1));
+        for (bh, (src, dst)) in k.chunks(src_rows).zip(kt.chunks_mut(dst_rows)).enumerate() {
             for j in 0..valid[bh / h] {
                 for (dd, &x) in src[j * hd..(j + 1) * hd].iter().enumerate() {
                     dst[dd * st + j] = x;
@@ -353,9 +355,12 @@ mod tests {
     /// Two observations with two suffix rows each; the prefix padded to 7 with garbage keys
     /// beyond each observation's valid length (masked by the bias, skipped by the kernel).
     fn case(hq: usize, hkv: usize, hd: usize) -> Case {
+        case_with(hq, hkv, hd, vec![7, 3])
+    }
+
+    fn case_with(hq: usize, hkv: usize, hd: usize, valid: Vec<usize>) -> Case {
         let dev = Device::Cpu;
         let (bo, per, p, ts) = (2, 2, 7, 5);
-        let valid = vec![7, 3];
         let r = |shape: &[usize]| Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
         let bias: Vec<f32> = valid
             .iter()
@@ -389,8 +394,15 @@ mod tests {
 
     #[test]
     fn matches_the_candle_ops_path() {
-        for (hq, hkv, hd) in [(8, 1, 16), (4, 2, 32), (2, 2, 8), (2, 1, 64)] {
-            let c = case(hq, hkv, hd);
+        // The last case leaves observation 0 no valid prefix key (only its own suffix).
+        for (hq, hkv, hd, valid) in [
+            (8, 1, 16, vec![7, 3]),
+            (4, 2, 32, vec![7, 3]),
+            (2, 2, 8, vec![1, 6]),
+            (2, 1, 64, vec![7, 3]),
+            (8, 1, 16, vec![0, 5]),
+        ] {
+            let c = case_with(hq, hkv, hd, valid);
             let scale = (hd as f64).powf(-0.5);
             let fused =
                 attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, &c.bias, &c.valid, 2, scale)
