@@ -236,31 +236,59 @@ impl PrefixCache {
     }
 }
 
-/// Attention of suffix queries over the cached prefix plus their own suffix keys, as one
-/// softmax over the concatenation (so it equals attention over `[prefix, suffix]` exactly).
+/// Attention of the prefix over itself: each row's queries over that row's first `valid_len[row]`
+/// keys (the packed valid prefix; `key_bias` masks the rest). On the CPU in f32 at inference this
+/// runs as one fused pass (`fused_attention`), otherwise as `attention` with the key bias.
+/// Returns `[B, T, Hq*hd]`.
+pub fn prefix_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    key_bias: &Tensor,
+    valid_len: &[usize],
+    scale: f64,
+) -> Result<Tensor> {
+    let own = [KeySet {
+        k,
+        v,
+        valid: Some(valid_len),
+        rows_per_key_row: 1,
+    }];
+    if fused_attention::applies(q, &own) {
+        return fused_attention::attention(q, &own, scale);
+    }
+    attention(q, k, v, Bias::Keys(key_bias), scale)
+}
+
+/// Attention of suffix queries over the cached prefix (layer `layer` of `cache`) plus their own
+/// suffix keys, as one softmax over the concatenation (so it equals attention over
+/// `[prefix, suffix]` exactly).
 ///
 /// `q`: `[R, Hq, Ts, hd]`; `k_s`, `v_s`: `[R, Hkv, Ts, hd]`; the cache holds `Bo` observations and
-/// suffix rows `o*rows_per_obs .. (o+1)*rows_per_obs` belong to observation `o`. The cache is
-/// read through a regrouping of the queries, never copied per row. `valid_len` is the number of
-/// valid (packed, leading) prefix keys per observation, the ones `key_bias` leaves open. On the
-/// CPU in f32 at inference this runs as one fused pass (`fused_attention`); otherwise, and
-/// whenever gradients are tracked, as candle ops. Returns `[R, Ts, Hq*hd]`.
-#[allow(clippy::too_many_arguments)]
+/// suffix rows `o*rows_per_obs .. (o+1)*rows_per_obs` belong to observation `o`. On the CPU in f32
+/// at inference this runs as one fused pass (`fused_attention`, which reads each observation's
+/// `valid_len` keys); otherwise, and whenever gradients are tracked, as candle ops
+/// (`attention_with_prefix_ops`). Returns `[R, Ts, Hq*hd]`.
 pub fn attention_with_prefix(
     q: &Tensor,
     k_s: &Tensor,
     v_s: &Tensor,
-    cache: &LayerKv,
-    key_bias: &Tensor,
-    valid_len: &[usize],
+    cache: &PrefixCache,
+    layer: usize,
     rows_per_obs: usize,
     scale: f64,
 ) -> Result<Tensor> {
+    let kv = cache.layers.get(layer).ok_or_else(|| {
+        candle_core::Error::Msg(format!(
+            "prefix cache has {} layers, no layer {layer}",
+            cache.layers.len()
+        ))
+    })?;
     let sets = [
         KeySet {
-            k: &cache.k,
-            v: &cache.v,
-            valid: Some(valid_len),
+            k: &kv.k,
+            v: &kv.v,
+            valid: Some(&cache.valid_len),
             rows_per_key_row: rows_per_obs,
         },
         KeySet {
@@ -273,11 +301,12 @@ pub fn attention_with_prefix(
     if fused_attention::applies(q, &sets) {
         return fused_attention::attention(q, &sets, scale);
     }
-    attention_with_prefix_ops(q, k_s, v_s, cache, key_bias, rows_per_obs, scale)
+    attention_with_prefix_ops(q, k_s, v_s, kv, &cache.key_bias, rows_per_obs, scale)
 }
 
-/// `attention_with_prefix` as candle ops (any device or dtype, with autograd).
-pub fn attention_with_prefix_ops(
+/// `attention_with_prefix` as candle ops (any device or dtype, with autograd). The cache's
+/// prefix keys are read through a regrouping of the queries, never copied per row.
+pub(crate) fn attention_with_prefix_ops(
     q: &Tensor,
     k_s: &Tensor,
     v_s: &Tensor,

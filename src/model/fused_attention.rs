@@ -339,17 +339,18 @@ fn attend_rows_body<const HD: usize, M: MulAdd>(ctx: &Ctx<'_>, first: usize, out
 mod tests {
     use super::*;
     use crate::model::attention::{
-        attention_with_prefix, attention_with_prefix_ops, LayerKv, MASKED_LOGIT,
+        attention, attention_with_prefix, attention_with_prefix_ops, prefix_attention, Bias,
+        LayerKv, PrefixCache, MASKED_LOGIT,
     };
+    use crate::model::test_support::max_abs;
     use candle_core::{Device, IndexOp, Var};
 
     struct Case {
         q: Tensor,
         k_s: Tensor,
         v_s: Tensor,
-        cache: LayerKv,
-        bias: Tensor,
-        valid: Vec<usize>,
+        /// One layer.
+        cache: PrefixCache,
     }
 
     /// Two observations with two suffix rows each; the prefix padded to 7 with garbage keys
@@ -358,38 +359,33 @@ mod tests {
         case_with(hq, hkv, hd, vec![7, 3])
     }
 
-    fn case_with(hq: usize, hkv: usize, hd: usize, valid: Vec<usize>) -> Case {
-        let dev = Device::Cpu;
-        let (bo, per, p, ts) = (2, 2, 7, 5);
-        let r = |shape: &[usize]| Tensor::randn(0f32, 1.0, shape, &dev).unwrap();
+    fn key_bias(valid: &[usize], p: usize) -> Tensor {
         let bias: Vec<f32> = valid
             .iter()
             .flat_map(|&n| (0..p).map(move |j| if j < n { 0.0 } else { MASKED_LOGIT }))
             .collect();
-        Case {
-            q: r(&[bo * per, hq, ts, hd]),
-            k_s: r(&[bo * per, hkv, ts, hd]),
-            v_s: r(&[bo * per, hkv, ts, hd]),
-            cache: LayerKv {
-                k: r(&[bo, hkv, p, hd]),
-                v: r(&[bo, hkv, p, hd]),
-            },
-            bias: Tensor::from_vec(bias, (bo, 1, 1, p), &dev).unwrap(),
-            valid,
-        }
+        Tensor::from_vec(bias, (valid.len(), 1, 1, p), &Device::Cpu).unwrap()
     }
 
-    fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
+    fn randn(shape: &[usize]) -> Tensor {
+        Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap()
+    }
+
+    fn case_with(hq: usize, hkv: usize, hd: usize, valid: Vec<usize>) -> Case {
+        let (bo, per, p, ts) = (2, 2, 7, 5);
+        Case {
+            q: randn(&[bo * per, hq, ts, hd]),
+            k_s: randn(&[bo * per, hkv, ts, hd]),
+            v_s: randn(&[bo * per, hkv, ts, hd]),
+            cache: PrefixCache {
+                layers: vec![LayerKv {
+                    k: randn(&[bo, hkv, p, hd]),
+                    v: randn(&[bo, hkv, p, hd]),
+                }],
+                key_bias: key_bias(&valid, p),
+                valid_len: valid,
+            },
+        }
     }
 
     #[test]
@@ -404,12 +400,9 @@ mod tests {
         ] {
             let c = case_with(hq, hkv, hd, valid);
             let scale = (hd as f64).powf(-0.5);
-            let fused =
-                attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, &c.bias, &c.valid, 2, scale)
-                    .unwrap();
-            let ops = attention_with_prefix_ops(&c.q, &c.k_s, &c.v_s, &c.cache, &c.bias, 2, scale)
-                .unwrap();
-            assert_eq!(fused.dims(), ops.dims());
+            let fused = attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, 0, 2, scale).unwrap();
+            let (kv, bias) = (&c.cache.layers[0], &c.cache.key_bias);
+            let ops = attention_with_prefix_ops(&c.q, &c.k_s, &c.v_s, kv, bias, 2, scale).unwrap();
             // Same sums in another order (gemm blocks the dot products): f32 rounding only.
             let d = max_abs(&fused, &ops);
             assert!(d < 1e-5, "hq {hq} hkv {hkv} hd {hd}: differ by {d}");
@@ -417,25 +410,42 @@ mod tests {
     }
 
     #[test]
+    fn prefix_attention_matches_the_key_bias_path() {
+        // Three rows of 9 positions, 9 / 4 / 1 of them valid; padded queries included.
+        let valid = [9, 4, 1];
+        let (q, k, v) = (
+            randn(&[3, 8, 9, 16]),
+            randn(&[3, 1, 9, 16]),
+            randn(&[3, 1, 9, 16]),
+        );
+        let bias = key_bias(&valid, 9);
+        let fused = prefix_attention(&q, &k, &v, &bias, &valid, 0.25).unwrap();
+        let ops = attention(&q, &k, &v, Bias::Keys(&bias), 0.25).unwrap();
+        let d = max_abs(&fused, &ops);
+        assert!(d < 1e-5, "differ by {d}");
+    }
+
+    #[test]
     fn a_row_gives_the_same_bits_alone_and_in_a_batch() {
         let c = case(8, 1, 16);
-        let both =
-            attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, &c.bias, &c.valid, 2, 0.25)
-                .unwrap();
+        let both = attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, 0, 2, 0.25).unwrap();
         // Observation 1 alone, its cache cut to its own valid keys.
-        let n = c.valid[1];
-        let alone_cache = LayerKv {
-            k: c.cache.k.i((1..2, .., ..n, ..)).unwrap(),
-            v: c.cache.v.i((1..2, .., ..n, ..)).unwrap(),
+        let n = c.cache.valid_len[1];
+        let kv = &c.cache.layers[0];
+        let alone_cache = PrefixCache {
+            layers: vec![LayerKv {
+                k: kv.k.i((1..2, .., ..n, ..)).unwrap(),
+                v: kv.v.i((1..2, .., ..n, ..)).unwrap(),
+            }],
+            key_bias: c.cache.key_bias.i((1..2, .., .., ..n)).unwrap(),
+            valid_len: vec![n],
         };
-        let alone_bias = c.bias.i((1..2, .., .., ..n)).unwrap();
         let alone = attention_with_prefix(
             &c.q.i(2..4).unwrap(),
             &c.k_s.i(2..4).unwrap(),
             &c.v_s.i(2..4).unwrap(),
             &alone_cache,
-            &alone_bias,
-            &[n],
+            0,
             2,
             0.25,
         )

@@ -10,6 +10,8 @@ pub mod kernels;
 pub mod layers;
 pub mod pi05;
 pub mod siglip;
+#[cfg(test)]
+pub(crate) mod test_support;
 pub mod weights;
 
 pub use config::{GemmaConfig, Pi05Config, SiglipConfig};

@@ -5,10 +5,10 @@ use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::attention::{
-    attention, attention_with_prefix, Bias, LayerKv, PrefixCache, RotaryTable, MASKED_LOGIT,
+    attention, attention_with_prefix, prefix_attention, Bias, LayerKv, PrefixCache, RotaryTable,
+    MASKED_LOGIT,
 };
 use super::config::Pi05Config;
-use super::fused_attention::{self, KeySet};
 use super::gemma::{GemmaLayer, LayerModulation};
 use super::layers::{swish, AdaRmsNorm, Linear, Modulation, RmsNorm};
 use super::siglip::SiglipVision;
@@ -174,23 +174,14 @@ impl Pi05Backbone {
             if li == last && !with_output {
                 break;
             }
-            let own = [KeySet {
-                k: &qkv.k,
-                v: &qkv.v,
-                valid: Some(&valid_len),
-                rows_per_key_row: 1,
-            }];
-            let a = if fused_attention::applies(&qkv.q, &own) {
-                fused_attention::attention(&qkv.q, &own, layer.attn_scale())?
-            } else {
-                attention(
-                    &qkv.q,
-                    &qkv.k,
-                    &qkv.v,
-                    Bias::Keys(&key_bias),
-                    layer.attn_scale(),
-                )?
-            };
+            let a = prefix_attention(
+                &qkv.q,
+                &qkv.k,
+                &qkv.v,
+                &key_bias,
+                &valid_len,
+                layer.attn_scale(),
+            )?;
             x = layer.finish(&x, &a, None)?;
         }
         let hidden = if with_output {
@@ -406,9 +397,8 @@ impl ActionExpert {
                 &qkv.q,
                 &qkv.k,
                 &qkv.v,
-                &ctx.cache.layers[i],
-                &ctx.cache.key_bias,
-                &ctx.cache.valid_len,
+                &ctx.cache,
+                i,
                 ctx.rows_per_obs,
                 layer.attn_scale(),
             )?;
