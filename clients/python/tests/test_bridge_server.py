@@ -101,6 +101,39 @@ def test_ctrl_c_stops_cleanly_and_writes_the_log(
     np.testing.assert_allclose(robot.joint_velocities(), 0.0)
 
 
+def _distance_to_segment(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    d = b - a
+    t = float(np.clip(np.dot(q - a, d) / max(float(np.dot(d, d)), 1e-18), 0.0, 1.0))
+    return float(np.abs(q - (a + t * d)).max())
+
+
+def _path_error(followed: np.ndarray, targets: np.ndarray, lag_steps: int) -> float:
+    """How far a followed trajectory strays from the polyline of the commanded targets.
+
+    Row i of the log holds the position read just before step i's command and the target of step
+    i - 1; row 0 holds the start. The controller starts from where it was (not from the bridge's
+    measured q0, which differs by the settling error of the reset move), so the path runs from
+    followed[0] through targets[1:]. A per-step distance to the newest target measures timing as
+    much as tracking: franky-sim plays the motion in wall-clock time, and with the server busy
+    computing the next chunk on the same two cores it ran up to 3 control periods (0.04 rad) late
+    (measured with two CPU hogs beside the test; CI once failed a per-step bound at 0.035).
+    Being late keeps a position on the path; a wrong or lost target takes it off. So each row
+    must lie near the segments between the last lag_steps + 1 points of the path (jerk limits
+    cut the corners where the direction changes). Returns the largest per-joint distance (rad).
+    """
+    path = np.asarray(targets, dtype=np.float64).copy()
+    path[0] = followed[0]
+    worst = 0.0
+    for i in range(1, len(followed)):
+        window = path[max(0, i - lag_steps) : i + 1]
+        err = min(
+            _distance_to_segment(followed[i], window[j], window[j + 1])
+            for j in range(len(window) - 1)
+        )
+        worst = max(worst, err)
+    return worst
+
+
 @pytest.mark.parametrize("mode", ["sync", "async"])
 @pytest.mark.parametrize("head", ["cimle", "flow"])
 def test_franky_bridge_against_franky_sim(
@@ -129,10 +162,40 @@ def test_franky_bridge_against_franky_sim(
             # ones lag during motion and settle onto them after the stop.
             np.testing.assert_allclose(robot.commanded_positions(), expected, atol=5e-3)
             np.testing.assert_allclose(log.final_joint_positions, expected, atol=5e-3)
-            # While moving, the controller's q_d and the measured positions track the commanded
-            # targets to a few 0.01 rad (jerk and acceleration limits smooth each step).
-            assert np.abs(data["desired_positions"] - data["commanded_positions"]).max() < 0.03
-            assert np.abs(data["joint_positions"] - data["commanded_positions"]).max() < 0.05
+            # While moving, the controller's q_d and the measured positions follow the path of the
+            # commanded targets (see _path_error for why a path and not a per-step distance).
+            targets = data["commanded_positions"]
+            desired_err = _path_error(data["desired_positions"], targets, lag_steps=4)
+            measured_err = _path_error(data["joint_positions"], targets, lag_steps=6)
+            # Measured over 48 episodes with two CPU hogs beside the test: 0.002-0.014 rad, one
+            # 0.022 (desired), 0.008-0.014 (measured). One step at the top speed is 0.013 rad.
+            assert desired_err < 0.025, (desired_err, robot.planner_failures)
+            assert measured_err < 0.03, (measured_err, robot.planner_failures)
             assert np.abs(expected - q0).max() > 0.005, "the arm did not move"
     finally:
         robot.close()
+
+
+def test_franky_close_frees_the_robot_while_still_referenced(franky_sim: str) -> None:
+    """After close() the next client connects, although the closed backend is still alive.
+
+    A failed test keeps its locals alive in the traceback; before close() dropped franky's
+    handles, the next test's connection to the single-client simulator then waited forever.
+    """
+    from imle_vla_client.franka import FrankyRobot
+
+    kept = FrankyRobot(franky_sim)
+    kept.close()
+    kept.close()  # idempotent
+    result: list[Any] = []
+
+    def connect() -> None:
+        second = FrankyRobot(franky_sim)
+        result.append(second.joint_positions())
+        second.close()
+
+    t = threading.Thread(target=connect, daemon=True)
+    t.start()
+    t.join(timeout=30.0)
+    assert not t.is_alive(), "the second connection waited for the first client to go away"
+    assert result and result[0].shape == (7,)

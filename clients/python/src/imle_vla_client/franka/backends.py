@@ -155,11 +155,15 @@ class FrankyRobot:
         self._gripper_done: bool | None = None
         self._gripper_wake = threading.Event()
         self._gripper_quit = False
+        self._gripper_thread: threading.Thread | None = None
         if self._gripper is not None:
-            threading.Thread(target=self._gripper_loop, name="franky-gripper", daemon=True).start()
+            self._gripper_thread = threading.Thread(
+                target=self._gripper_loop, args=(self._gripper,), name="franky-gripper", daemon=True
+            )
+            self._gripper_thread.start()
+        self._closed = False
 
-    def _gripper_loop(self) -> None:
-        assert self._gripper is not None
+    def _gripper_loop(self, gripper: Any) -> None:
         while not self._gripper_quit:
             self._gripper_wake.wait(timeout=0.5)
             self._gripper_wake.clear()
@@ -168,11 +172,11 @@ class FrankyRobot:
                 continue
             width = 0.0 if wanted else self._gripper_max
             try:
-                self._gripper.move(width, self._gripper_speed)
+                gripper.move(width, self._gripper_speed)
             except self._franky.Exception:
                 pass  # a grasp that meets an object, or a fault: the next wish retries
             self._gripper_done = wanted
-            self._gripper_width = float(self._gripper.width)
+            self._gripper_width = float(gripper.width)
 
     def joint_positions(self) -> Vec:
         return np.asarray(self.robot.state.q, dtype=np.float64)
@@ -252,9 +256,25 @@ class FrankyRobot:
         )
 
     def close(self) -> None:
+        """Stop the arm and drop both connections now.
+
+        franky has no explicit disconnect: a connection ends when its object is freed. Whoever
+        still holds this backend (a traceback, a log) would otherwise keep the robot's single
+        client slot, and the next `franky.Robot(...)` for that robot would wait forever.
+        """
+        if self._closed:
+            return
+        self._closed = True
         self._gripper_quit = True
         self._gripper_wake.set()
-        self.stop()
+        try:
+            self.stop()
+        finally:
+            if self._gripper_thread is not None:
+                # A finger motion in progress blocks the thread for at most its duration.
+                self._gripper_thread.join(timeout=10.0)
+            self._gripper = None
+            del self.robot
 
 
 def make_backend(name: str, **kwargs: Any) -> RobotBackend:
