@@ -122,17 +122,22 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
     }
     println!("model: {}", model.metadata().model_id);
     for head in &args.heads {
-        let m = model.clone();
-        let h = head.clone();
-        let alone = tokio::task::spawn_blocking(move || loadgen::engine_alone_p50_ms(&*m, &h, 30))
-            .await??;
-        println!(
-            "head={head} engine alone (prepare + batch of 1, two 224x224 views): p50 {alone:.2} ms"
-        );
-        // Hz per (setting, robot count), one entry per round. Rounds alternate the order of the
-        // settings, so slow drift of a shared machine's load does not favour either.
+        // Hz and p50 per (setting, robot count), one entry per round. Rounds alternate the order
+        // of the settings, so slow drift of a shared machine's load does not favour either.
         let mut hz: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); args.robots.len()]; settings.len()];
+        let mut p50: Vec<Vec<Vec<f64>>> = hz.clone();
+        // The engine alone, measured again in every round, right before that round's servers:
+        // what the server adds is judged against the engine under the same machine load.
+        let mut alone = Vec::new();
         for round in 0..args.rounds.max(1) {
+            let m = model.clone();
+            let h = head.clone();
+            let a = tokio::task::spawn_blocking(move || loadgen::engine_alone_p50_ms(&*m, &h, 30))
+                .await??;
+            println!(
+                "head={head} round={round} engine alone (prepare + batch of 1, two 224x224 views): p50 {a:.2} ms"
+            );
+            alone.push(a);
             let mut order: Vec<usize> = (0..settings.len()).collect();
             if round % 2 == 1 {
                 order.reverse();
@@ -155,27 +160,48 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
                     loadgen::run_suite(model.clone(), batcher, &args.robots, base).await?;
                 for (k, r) in reports.iter().enumerate() {
                     hz[si][k].push(r.hz);
+                    p50[si][k].push(r.p50_ms);
                 }
                 let title = format!("head={head} {label} (max_batch_size={max_batch_size})");
                 println!("{}", loadgen::format_table(&title, &reports));
             }
         }
+        if let Some(k) = args.robots.iter().position(|&n| n == 1) {
+            for (si, (label, _)) in settings.iter().enumerate() {
+                let each: Vec<f64> = p50[si][k].iter().zip(&alone).map(|(p, a)| p - a).collect();
+                println!(
+                    "head={head} robots=1 {label} server_overhead_p50_ms rounds={} median={:.2} each={}",
+                    each.len(),
+                    median(&each),
+                    listed(&each)
+                );
+            }
+        }
         if settings.len() == 2 {
             for (k, n) in args.robots.iter().enumerate() {
-                let mut ratios: Vec<f64> =
-                    hz[0][k].iter().zip(&hz[1][k]).map(|(a, b)| a / b).collect();
-                let listed: Vec<String> = ratios.iter().map(|r| format!("{r:.2}")).collect();
-                ratios.sort_by(f64::total_cmp);
+                let ratios: Vec<f64> = hz[0][k].iter().zip(&hz[1][k]).map(|(a, b)| a / b).collect();
                 println!(
                     "head={head} robots={n} batching_on_over_off_hz rounds={} median={:.2} each={}",
                     ratios.len(),
-                    ratios[ratios.len() / 2],
-                    listed.join(",")
+                    median(&ratios),
+                    listed(&ratios)
                 );
             }
         }
     }
     Ok(())
+}
+
+/// The middle value (the upper one of an even count), as the summary lines have always used.
+fn median(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn listed(values: &[f64]) -> String {
+    let v: Vec<String> = values.iter().map(|x| format!("{x:.2}")).collect();
+    v.join(",")
 }
 
 /// An empty `IMLE_VLA_*` variable means "not set" (container templates often pass empty ones);

@@ -65,17 +65,50 @@ pub fn resize_triangle(img: &RgbImage, width: u32, height: u32) -> RgbImage {
     if (sw, sh) == (dw, dh) {
         return img.clone();
     }
-    let src = img.as_raw();
+    let out = resize_dispatch(img.as_raw(), (sw, sh), (dw, dh));
+    RgbImage::from_raw(width, height, out).expect("buffer sized for the image")
+}
+
+/// Values of an output row the vertical pass sums at a time: four AVX2 registers.
+const V_BLOCK: usize = 32;
+
+/// The passes compiled for AVX2 where the CPU has it (twice the lanes of the x86-64 baseline's
+/// SSE2 for the vertical pass and its u8 -> f32 conversions). Only multiplies and adds, never
+/// fused, so both builds give the same bytes.
+fn resize_dispatch(src: &[u8], (sw, sh): (usize, usize), (dw, dh): (usize, usize)) -> Vec<u8> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports the feature the function was compiled for.
+            return unsafe { resize_avx2(src, (sw, sh), (dw, dh)) };
+        }
+    }
+    resize_passes(src, (sw, sh), (dw, dh))
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn resize_avx2(src: &[u8], sw_sh: (usize, usize), dw_dh: (usize, usize)) -> Vec<u8> {
+    resize_passes(src, sw_sh, dw_dh)
+}
+
+#[inline(always)]
+fn resize_passes(src: &[u8], (sw, sh): (usize, usize), (dw, dh): (usize, usize)) -> Vec<u8> {
     let row = sw * 3;
     // Vertical pass: `[dh, sw, 3]` in f32.
     let vt = taps(sh, dh);
     let mut tmp = vec![0f32; dh * row];
     for (oy, acc) in tmp.chunks_exact_mut(row).enumerate() {
         let first = vt.left[oy];
-        for (i, &w) in vt.weights[oy].iter().enumerate() {
-            let line = &src[(first + i) * row..][..row];
-            for (a, &p) in acc.iter_mut().zip(line) {
-                *a += p as f32 * w;
+        let window = &src[first * row..][..vt.weights[oy].len() * row];
+        // A block of the output row stays in registers over all taps (each value still summed
+        // tap by tap in order); the row as a whole would go through memory once per tap.
+        for (b, block) in acc.chunks_mut(V_BLOCK).enumerate() {
+            let x0 = b * V_BLOCK;
+            for (line, &w) in window.chunks_exact(row).zip(&vt.weights[oy]) {
+                for (a, &p) in block.iter_mut().zip(&line[x0..]) {
+                    *a += p as f32 * w;
+                }
             }
         }
     }
@@ -97,7 +130,7 @@ pub fn resize_triangle(img: &RgbImage, width: u32, height: u32) -> RgbImage {
             }
         }
     }
-    RgbImage::from_raw(width, height, out).expect("buffer sized for the image")
+    out
 }
 
 #[cfg(test)]

@@ -1,7 +1,9 @@
 //! Prompt tokenisation the PaliGemma way (BOS first, no EOS, no padding in the output), and a
 //! small deterministic tokenizer for the built-in demo model.
 
+use std::collections::HashMap;
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use tokenizers::decoders::byte_fallback::ByteFallback;
 use tokenizers::decoders::fuse::Fuse;
@@ -22,7 +24,17 @@ pub struct PromptTokenizer {
     tokenizer: Tokenizer,
     bos_id: u32,
     max_len: usize,
+    /// Tokens of recently seen segments. A robot sends the same task text with every request
+    /// (several times a second for a whole episode), and encoding is deterministic, so the
+    /// tokenizer's work (a fifth of a `tiny` request's preprocessing) is done once per text.
+    cache: Mutex<HashMap<String, Arc<[u32]>>>,
 }
+
+/// Segments remembered before the cache starts over. Texts that change with every request (the
+/// discretised state of a pi0.5 prompt) would otherwise grow it without bound.
+const CACHED_SEGMENTS: usize = 1024;
+/// Longer segments are encoded every time: a cache of long, one-off texts saves nothing.
+const CACHED_SEGMENT_BYTES: usize = 1024;
 
 impl std::fmt::Debug for PromptTokenizer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -58,7 +70,36 @@ impl PromptTokenizer {
             tokenizer,
             bos_id,
             max_len,
+            cache: Mutex::new(HashMap::new()),
         })
+    }
+
+    /// The tokens of one segment (no BOS), from the cache when seen before.
+    fn segment_ids(&self, segment: &str) -> Result<Arc<[u32]>, PreprocessError> {
+        let cacheable = segment.len() <= CACHED_SEGMENT_BYTES;
+        if cacheable {
+            if let Some(ids) = self.lock_cache().get(segment) {
+                return Ok(ids.clone());
+            }
+        }
+        let enc = self
+            .tokenizer
+            .encode(segment, false)
+            .map_err(|e| PreprocessError::new(format!("cannot tokenise prompt: {e}")))?;
+        let ids: Arc<[u32]> = enc.get_ids().into();
+        if cacheable {
+            let mut cache = self.lock_cache();
+            if cache.len() >= CACHED_SEGMENTS {
+                cache.clear();
+            }
+            cache.insert(segment.to_string(), ids.clone());
+        }
+        Ok(ids)
+    }
+
+    fn lock_cache(&self) -> std::sync::MutexGuard<'_, HashMap<String, Arc<[u32]>>> {
+        // The map holds only finished entries, so one left by a panicking thread is still valid.
+        self.cache.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     pub fn bos_id(&self) -> u32 {
@@ -99,11 +140,7 @@ impl PromptTokenizer {
         }
         let mut ids = vec![self.bos_id];
         for segment in segments {
-            let enc = self
-                .tokenizer
-                .encode(segment.as_ref(), false)
-                .map_err(|e| PreprocessError::new(format!("cannot tokenise prompt: {e}")))?;
-            ids.extend_from_slice(enc.get_ids());
+            ids.extend_from_slice(&self.segment_ids(segment.as_ref())?);
         }
         if ids.len() > self.max_len {
             return Err(PreprocessError::new(format!(
@@ -314,6 +351,40 @@ mod tests {
         assert_eq!(t.token_to_id("<eos>"), Some(DEMO_EOS_ID));
         assert_eq!(t.token_to_id("<bos>"), Some(DEMO_BOS_ID));
         assert_eq!(t.token_to_id("<unk>"), Some(DEMO_UNK_ID));
+    }
+
+    /// The ids straight from the tokenizer, bypassing the cache.
+    fn uncached(t: &PromptTokenizer, segments: &[&str]) -> Vec<u32> {
+        let mut ids = vec![t.bos_id()];
+        for s in segments {
+            ids.extend_from_slice(t.inner().encode(*s, false).unwrap().get_ids());
+        }
+        ids
+    }
+
+    #[test]
+    fn cached_segments_give_the_tokenizers_own_ids() {
+        let t = demo(4096);
+        let segments = ["pick up the red cup", "\n"];
+        let first = t.encode_segments(&segments).unwrap();
+        assert_eq!(first, uncached(&t, &segments));
+        // Now from the cache, and with the segments in other combinations.
+        assert_eq!(t.encode_segments(&segments).unwrap(), first);
+        assert_eq!(
+            t.encode_segments(&["\n", "pick up the red cup"]).unwrap(),
+            uncached(&t, &["\n", "pick up the red cup"])
+        );
+        // Past the capacity the cache starts over; results stay the same and the map bounded.
+        for i in 0..CACHED_SEGMENTS + 10 {
+            let text = format!("move {i} blocks");
+            assert_eq!(t.encode(&text).unwrap(), uncached(&t, &[&text]));
+        }
+        assert!(t.lock_cache().len() <= CACHED_SEGMENTS);
+        assert_eq!(t.encode_segments(&segments).unwrap(), first);
+        // A long segment is not kept.
+        let long = "stack the cups ".repeat(CACHED_SEGMENT_BYTES / 10);
+        assert_eq!(t.encode(&long).unwrap(), uncached(&t, &[&long]));
+        assert!(!t.lock_cache().contains_key(&long));
     }
 
     #[test]
