@@ -126,6 +126,8 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
         // of the settings, so slow drift of a shared machine's load does not favour either.
         let mut hz: Vec<Vec<Vec<f64>>> = vec![vec![Vec::new(); args.robots.len()]; settings.len()];
         let mut p50: Vec<Vec<Vec<f64>>> = hz.clone();
+        // Model time per request (the batch's time over its size), for the model-bound ratio.
+        let mut model_per_req: Vec<Vec<Vec<f64>>> = hz.clone();
         // The engine alone, measured again in every round, right before that round's servers:
         // what the server adds is judged against the engine under the same machine load.
         let mut alone = Vec::new();
@@ -161,6 +163,7 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
                 for (k, r) in reports.iter().enumerate() {
                     hz[si][k].push(r.hz);
                     p50[si][k].push(r.p50_ms);
+                    model_per_req[si][k].push(r.model_ms / r.mean_batch.max(1.0));
                 }
                 let title = format!("head={head} {label} (max_batch_size={max_batch_size})");
                 println!("{}", loadgen::format_table(&title, &reports));
@@ -185,6 +188,20 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
                     ratios.len(),
                     median(&ratios),
                     listed(&ratios)
+                );
+                // What the ratio would be if only model time counted: the model thread's time per
+                // request without batching over that with it. Where the model thread is busy
+                // all the time without batching, the Hz ratio cannot exceed this.
+                let bound: Vec<f64> = model_per_req[1][k]
+                    .iter()
+                    .zip(&model_per_req[0][k])
+                    .map(|(off, on)| off / on)
+                    .collect();
+                println!(
+                    "head={head} robots={n} model_time_ratio_off_over_on rounds={} median={:.2} each={}",
+                    bound.len(),
+                    median(&bound),
+                    listed(&bound)
                 );
             }
         }

@@ -40,7 +40,31 @@ pub struct LoadReport {
     pub model_ms: f64,
     /// Mean server-side total time per request, ms.
     pub server_ms: f64,
+    /// CPU time of the whole process (server and simulated robots) over the measured window,
+    /// in cores: near the machine's core count means the CPU, not the server's design, is the
+    /// limit. NaN where the platform gives no process CPU time.
+    pub cores_busy: f64,
 }
+
+/// CPU time this process has used so far (user + system, all threads), seconds.
+#[cfg(unix)]
+fn process_cpu_s() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
+        return f64::NAN;
+    }
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(u.ru_utime) + tv(u.ru_stime)
+}
+
+#[cfg(not(unix))]
+fn process_cpu_s() -> f64 {
+    f64::NAN
+}
+
+/// When the measured window ends, and the process CPU time when it began.
+type Window = Arc<tokio::sync::OnceCell<(Instant, f64)>>;
 
 /// Writes a checkpoint of a size preset (`tiny`, `small-droid`, ...) with deterministic random
 /// weights, the demo tokenizer and norm stats: for measuring speed, which does not depend on
@@ -113,7 +137,7 @@ async fn robot(
     cfg: LoadConfig,
     template: pb::InferRequest,
     id: usize,
-    until: Arc<tokio::sync::OnceCell<Instant>>,
+    until: Window,
 ) -> anyhow::Result<RobotStats> {
     let mut client = PolicyServiceClient::connect(format!("http://{addr}"))
         .await
@@ -133,8 +157,8 @@ async fn robot(
     loop {
         let measuring = k as usize >= cfg.warmup_requests;
         if measuring {
-            let end = *until
-                .get_or_init(|| async { Instant::now() + cfg.duration })
+            let (end, _) = *until
+                .get_or_init(|| async { (Instant::now() + cfg.duration, process_cpu_s()) })
                 .await;
             if Instant::now() >= end {
                 break;
@@ -193,8 +217,12 @@ pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadRepo
         server_ms += s.server_ms;
         errors += s.errors;
     }
-    let start = until.get().map(|end| *end - cfg.duration).unwrap_or(t0);
+    let (start, cpu_start) = until
+        .get()
+        .map(|&(end, cpu)| (end - cfg.duration, cpu))
+        .unwrap_or((t0, f64::NAN));
     let elapsed = start.elapsed();
+    let cores_busy = (process_cpu_s() - cpu_start) / elapsed.as_secs_f64();
     all.sort_by(f64::total_cmp);
     let n = all.len();
     Ok(LoadReport {
@@ -212,6 +240,7 @@ pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadRepo
         },
         model_ms: model_ms / n.max(1) as f64,
         server_ms: server_ms / n.max(1) as f64,
+        cores_busy,
     })
 }
 
@@ -291,7 +320,7 @@ pub async fn run_suite<M: PolicyModel>(
 /// A fixed-width table of reports.
 pub fn format_table(title: &str, reports: &[LoadReport]) -> String {
     let mut s = format!(
-        "{title}\n{:>6} {:>9} {:>10} {:>9} {:>9} {:>10} {:>10} {:>10} {:>6}\n",
+        "{title}\n{:>6} {:>9} {:>10} {:>9} {:>9} {:>10} {:>10} {:>10} {:>6} {:>6}\n",
         "robots",
         "requests",
         "agg Hz",
@@ -300,11 +329,12 @@ pub fn format_table(title: &str, reports: &[LoadReport]) -> String {
         "batch",
         "model ms",
         "server ms",
-        "errors"
+        "errors",
+        "cores"
     );
     for r in reports {
         s += &format!(
-            "{:>6} {:>9} {:>10.1} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>10.2} {:>6}\n",
+            "{:>6} {:>9} {:>10.1} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>10.2} {:>6} {:>6.2}\n",
             r.robots,
             r.requests,
             r.hz,
@@ -313,7 +343,8 @@ pub fn format_table(title: &str, reports: &[LoadReport]) -> String {
             r.mean_batch,
             r.model_ms,
             r.server_ms,
-            r.errors
+            r.errors,
+            r.cores_busy
         );
     }
     s
