@@ -209,11 +209,11 @@ async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> an
     Ok(())
 }
 
-/// The middle value (the upper one of an even count), as the summary lines have always used.
+/// The middle value (the upper one of an even count), by the same rule as the tables' p50.
 fn median(values: &[f64]) -> f64 {
     let mut v = values.to_vec();
     v.sort_by(f64::total_cmp);
-    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    loadgen::percentile(&v, 0.5)
 }
 
 fn listed(values: &[f64]) -> String {

@@ -116,7 +116,8 @@ pub fn template_request(meta: &pb::Metadata) -> pb::InferRequest {
     }
 }
 
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+/// The value at quantile `q` of sorted values (nearest rank, rounding half up; NaN if empty).
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
     }
@@ -348,4 +349,18 @@ pub fn format_table(title: &str, reports: &[LoadReport]) -> String {
         );
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::percentile;
+
+    #[test]
+    fn percentile_takes_the_nearest_rank() {
+        assert_eq!(percentile(&[1.0, 2.0, 3.0], 0.5), 2.0);
+        assert_eq!(percentile(&[1.0, 2.0, 3.0, 4.0], 0.5), 3.0); // the upper middle
+        assert_eq!(percentile(&[1.0, 2.0, 3.0, 4.0], 0.99), 4.0);
+        assert_eq!(percentile(&[5.0], 0.0), 5.0);
+        assert!(percentile(&[], 0.5).is_nan());
+    }
 }
