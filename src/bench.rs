@@ -12,9 +12,9 @@ use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::checkpoint::Checkpoint;
 use crate::engine::demo::random_weights;
 use crate::engine::CheckpointConfig;
-use crate::model::weights::Checkpoint;
 use crate::model::{
     ActionExpert, ActionHead, CimleHead, CimleOutput, FlowHead, Pi05Backbone, Pi05Config,
     PrefixInputs,
@@ -55,14 +55,27 @@ fn load_model(config: &str) -> Result<BenchModel> {
         (Device::Cpu, DType::F32)
     };
     let path = Path::new(config);
-    let (backbone, e1, e2) = if path.is_dir() {
+    let (backbone, e1, e2, cimle_output) = if path.is_dir() {
         let ck = CheckpointConfig::load(path)?;
         let cfg = ck.model.resolve()?;
-        let file = Checkpoint::open(&path.join(&ck.weights), &cfg, None)?;
+        let table =
+            crate::checkpoint::TensorTable::open(&path.join(&ck.weights), ck.weight_set, ck.lora)?;
+        let file = Checkpoint::from_table(table, &cfg, None)?;
+        // The cIMLE head's own file when the checkpoint has one; speed does not depend on which
+        // expert's weights run, so the main expert stands in otherwise.
+        let cimle = ck.heads.cimle.clone().unwrap_or_default();
+        let e2 = match &cimle.weights {
+            Some(f) => {
+                Checkpoint::open(&path.join(f), &cfg, Some(crate::model::names::Part::Head))?
+                    .expert(&cfg, dtype, &dev)?
+            }
+            None => file.expert(&cfg, dtype, &dev)?,
+        };
         (
             file.backbone(&cfg, dtype, &dev)?,
             file.expert(&cfg, dtype, &dev)?,
-            file.expert(&cfg, dtype, &dev)?,
+            e2,
+            cimle.output,
         )
     } else {
         let cfg = match config {
@@ -71,18 +84,21 @@ fn load_model(config: &str) -> Result<BenchModel> {
                 .with_context(|| format!("unknown benchmark config `{other}`"))?,
         };
         // Random weights of the configuration's shape: speed does not depend on their values.
+        // The cIMLE head gets weights of its own (seed 1), as the demo's does.
         let vb = VarBuilder::from_tensors(random_weights(&cfg, 0)?, dtype, &dev);
+        let vb_cimle = VarBuilder::from_tensors(random_weights(&cfg, 1)?, dtype, &dev);
         (
             Pi05Backbone::new(&cfg, vb.clone())?,
-            ActionExpert::new(&cfg, vb.clone())?,
             ActionExpert::new(&cfg, vb)?,
+            ActionExpert::new(&cfg, vb_cimle)?,
+            CimleOutput::Direct,
         )
     };
     Ok(BenchModel {
         name: config.to_string(),
         backbone,
         flow: FlowHead::new("flow", e1, 10, 50)?,
-        cimle: CimleHead::new("cimle", e2, CimleOutput::Residual)?,
+        cimle: CimleHead::new("cimle", e2, cimle_output)?,
     })
 }
 

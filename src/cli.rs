@@ -47,6 +47,25 @@ pub enum Command {
     Train(imle_vla::train::cli::TrainArgs),
     /// The miniature experiment: dataset, training of every head, evaluation.
     MiniTask(imle_vla::train::cli::MiniTaskArgs),
+    /// Tell what a checkpoint folder holds and how it would be served (no weights are built).
+    Inspect {
+        dir: PathBuf,
+        #[command(flatten)]
+        checkpoint: CheckpointFlags,
+    },
+    /// One folder with both heads: the backbone and flow expert of BASE, the expert of an IMLE
+    /// checkpoint as the cIMLE head; only if the two backbones are bit-identical.
+    Compose {
+        /// The flow checkpoint (pi0.5 as released, or a flow fine-tune).
+        #[arg(long)]
+        base: PathBuf,
+        /// The IMLE-VLA checkpoint whose expert becomes the cIMLE head.
+        #[arg(long)]
+        cimle: PathBuf,
+        /// Where to write the composed checkpoint (our own format).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Benchmark backbone, flow-10 and cIMLE on one model (a preset name or a checkpoint dir).
     Bench {
         #[arg(long, default_value = "small-droid")]
@@ -64,6 +83,48 @@ pub enum Command {
     },
 }
 
+/// What a checkpoint folder cannot tell by itself (`inspect` takes the same as `serve`).
+#[derive(Debug, Args, Default)]
+pub struct CheckpointFlags {
+    /// Separate safetensors file for the cIMLE head (adds one when the checkpoint has none).
+    #[arg(long)]
+    pub cimle_weights: Option<PathBuf>,
+    /// How the `--cimle-weights` head reads its output: direct (the IMLE-VLA authors') or residual.
+    #[arg(long)]
+    pub cimle_output: Option<imle_vla::model::CimleOutput>,
+    /// The main expert's role where the format does not record it (`cimle` for an IMLE-VLA JAX
+    /// checkpoint after openpi's converter).
+    #[arg(long)]
+    pub expert_role: Option<imle_vla::checkpoint::ExpertRole>,
+    /// Main or EMA weights of a checkpoint holding both (default: what its config says).
+    #[arg(long)]
+    pub weights: Option<imle_vla::checkpoint::WeightSet>,
+    /// Whether the prompt carries the discretised state (default: what the format implies).
+    #[arg(long)]
+    pub state_in_prompt: Option<bool>,
+    /// Robot preset overriding the checkpoint's (`droid`, `libero`, `generic`).
+    #[arg(long)]
+    pub robot: Option<String>,
+    /// Tokenizer to use instead of the checkpoint's: `tokenizer.json` or SentencePiece `.model`.
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+}
+
+impl CheckpointFlags {
+    pub fn engine_options(self) -> imle_vla::engine::EngineOptions {
+        imle_vla::engine::EngineOptions {
+            cimle_weights: self.cimle_weights,
+            cimle_output: self.cimle_output,
+            expert_role: self.expert_role,
+            weight_set: self.weights,
+            state_in_prompt: self.state_in_prompt,
+            robot: self.robot,
+            tokenizer: self.tokenizer,
+            ..Default::default()
+        }
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct ServeArgs {
     /// TOML file with any of the options below (snake_case keys, e.g. `grpc_port = 50051`).
@@ -72,13 +133,27 @@ pub struct ServeArgs {
     /// Checkpoint directory (default: the built-in model).
     #[arg(long, env = "IMLE_VLA_CHECKPOINT")]
     pub checkpoint: Option<PathBuf>,
-    /// Separate safetensors file for the cIMLE head.
+    /// Separate safetensors file for the cIMLE head (adds one when the checkpoint has none).
     #[arg(long, env = "IMLE_VLA_CIMLE_WEIGHTS")]
     pub cimle_weights: Option<PathBuf>,
+    /// How the `--cimle-weights` head reads its output: direct (the IMLE-VLA authors') or residual.
+    #[arg(long, env = "IMLE_VLA_CIMLE_OUTPUT")]
+    pub cimle_output: Option<imle_vla::model::CimleOutput>,
+    /// The main expert's role where the format does not record it (`cimle` for an IMLE-VLA JAX
+    /// checkpoint after openpi's converter).
+    #[arg(long, env = "IMLE_VLA_EXPERT_ROLE")]
+    pub expert_role: Option<imle_vla::checkpoint::ExpertRole>,
+    /// Main or EMA weights of a checkpoint holding both (default: what its config says).
+    #[arg(long, env = "IMLE_VLA_WEIGHTS")]
+    pub weights: Option<imle_vla::checkpoint::WeightSet>,
+    /// Whether the prompt carries the discretised state (default: what the format implies).
+    #[arg(long, env = "IMLE_VLA_STATE_IN_PROMPT")]
+    pub state_in_prompt: Option<bool>,
     /// Robot preset overriding the checkpoint's (`droid`, `libero`, `generic`).
     #[arg(long, env = "IMLE_VLA_ROBOT")]
     pub robot: Option<String>,
-    /// tokenizer.json to use instead of the checkpoint's (LeRobot/openpi folders ship none).
+    /// Tokenizer to use instead of the checkpoint's: `tokenizer.json` or SentencePiece `.model`
+    /// (openpi and LeRobot folders ship none).
     #[arg(long, env = "IMLE_VLA_TOKENIZER")]
     pub tokenizer: Option<PathBuf>,
     /// Run on the CPU even in a CUDA build.
@@ -146,6 +221,10 @@ pub struct ServeArgs {
 pub struct FileConfig {
     pub checkpoint: Option<PathBuf>,
     pub cimle_weights: Option<PathBuf>,
+    pub cimle_output: Option<String>,
+    pub expert_role: Option<String>,
+    pub weights: Option<String>,
+    pub state_in_prompt: Option<bool>,
     pub robot: Option<String>,
     pub tokenizer: Option<PathBuf>,
     pub cpu: Option<bool>,
@@ -269,6 +348,25 @@ impl ServeArgs {
             checkpoint: self.checkpoint.or(file.checkpoint),
             engine: imle_vla::engine::EngineOptions {
                 cimle_weights: self.cimle_weights.or(file.cimle_weights),
+                cimle_output: self
+                    .cimle_output
+                    .map(Ok)
+                    .or(file.cimle_output.map(|s| s.parse()))
+                    .transpose()
+                    .map_err(anyhow::Error::msg)?,
+                expert_role: self
+                    .expert_role
+                    .map(Ok)
+                    .or(file.expert_role.map(|s| s.parse()))
+                    .transpose()
+                    .map_err(anyhow::Error::msg)?,
+                weight_set: self
+                    .weights
+                    .map(Ok)
+                    .or(file.weights.map(|s| s.parse()))
+                    .transpose()
+                    .map_err(anyhow::Error::msg)?,
+                state_in_prompt: self.state_in_prompt.or(file.state_in_prompt),
                 robot: self.robot.or(file.robot),
                 tokenizer: self.tokenizer.or(file.tokenizer),
                 force_cpu: self.cpu || file.cpu.unwrap_or(false),

@@ -11,6 +11,7 @@
 extern crate intel_mkl_src;
 
 pub mod bench;
+pub mod checkpoint;
 pub mod engine;
 pub mod model;
 pub mod preprocess;

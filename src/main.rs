@@ -286,6 +286,23 @@ fn main() -> anyhow::Result<()> {
             Command::Serve(args) => serve_cmd(args).await,
             Command::BenchServe(args) => bench_serve_cmd(args).await,
             Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
+            Command::Inspect { dir, checkpoint } => {
+                print!(
+                    "{}",
+                    imle_vla::engine::inspect::report(&dir, &checkpoint.engine_options())?
+                );
+                Ok(())
+            }
+            Command::Compose { base, cimle, out } => {
+                let c = imle_vla::checkpoint::compose::compose(&base, &cimle, &out)?;
+                println!(
+                    "wrote {}: {} backbone tensors bit-identical in both checkpoints, sha256 {}",
+                    c.out.display(),
+                    c.backbone_tensors,
+                    c.backbone_digest
+                );
+                Ok(())
+            }
             Command::ExportDefault { dir } => imle_vla::engine::builtin::write_builtin_model(&dir),
             Command::Bench {
                 config,

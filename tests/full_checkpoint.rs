@@ -6,7 +6,8 @@
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
-use imle_vla::model::weights::{expected_tensors, Checkpoint};
+use imle_vla::checkpoint::Checkpoint;
+use imle_vla::model::names::expected_tensors;
 use imle_vla::model::{ActionHead, CimleHead, CimleOutput, Pi05Config, PrefixInputs};
 
 #[test]

@@ -9,8 +9,8 @@ mod common_fixture;
 use common_fixture::{fixture, max_abs};
 
 use candle_core::{DType, Device, IndexOp, Tensor};
+use imle_vla::checkpoint::Checkpoint;
 use imle_vla::model::pi05::{joint_forward, JointInputs};
-use imle_vla::model::weights::Checkpoint;
 use imle_vla::model::{ActionExpert, Pi05Backbone, Pi05Config, PrefixInputs};
 
 struct Fx {

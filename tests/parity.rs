@@ -9,15 +9,21 @@
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
+use imle_vla::checkpoint::Checkpoint;
 use imle_vla::model::heads::{ActionHead, CimleHead, CimleOutput, FlowHead};
 use imle_vla::model::pi05::{joint_forward, JointInputs};
-use imle_vla::model::weights::Checkpoint;
 use imle_vla::model::{Pi05Config, PrefixInputs};
 
 mod common_fixture;
 use common_fixture::fixture;
 
 const TOL: f32 = 1e-4;
+
+/// Flow samples: LeRobot computes each step's time as `1 + k * dt` in double precision; with the
+/// same schedule the 10-, 5- and 1-step results agree to ~1e-6 (measured: 9.5e-7 f32, 7.2e-7
+/// bf16 file), so 5e-6 leaves room for summation order only. The f32-accumulated schedule we had
+/// before gave 5.4e-5 at 10 steps and would fail this bound.
+const FLOW_TOL: f32 = 5e-6;
 
 fn load(name: &str) -> HashMap<String, Tensor> {
     candle_core::safetensors::load(fixture(name), &Device::Cpu).unwrap()
@@ -174,8 +180,27 @@ fn check_file(model_file: &str, outputs_file: &str) {
     for steps in [10u32, 5, 1] {
         let a = flow.sample(&ctx, &inp.noise, Some(steps)).unwrap();
         let d = max_abs(&a, &out[&format!("actions_steps{steps}")]);
-        assert!(d < TOL, "{model_file}: actions_steps{steps} differ by {d}");
+        eprintln!("{model_file}: flow {steps} steps: {d:e}");
+        assert!(
+            d < FLOW_TOL,
+            "{model_file}: actions_steps{steps} differ by {d}"
+        );
     }
+    // The authors' one-step head reads the expert's output at t = 1 directly (v(z, 1)).
+    let direct = CimleHead::new(
+        "cimle",
+        ckpt.expert(&cfg, DType::F32, &dev).unwrap(),
+        CimleOutput::Direct,
+    )
+    .unwrap();
+    let d = max_abs(
+        &direct.sample(&ctx, &inp.noise, None).unwrap(),
+        &out["v_t_1_0"],
+    );
+    assert!(
+        d < TOL,
+        "{model_file}: direct cimle differs from v_t_1_0 by {d}"
+    );
     let cimle = CimleHead::new("cimle", expert, CimleOutput::Residual).unwrap();
     let d = max_abs(
         &cimle.sample(&ctx, &inp.noise, None).unwrap(),

@@ -5,9 +5,10 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
+use imle_vla::checkpoint::Checkpoint;
 use imle_vla::engine::{Engine, EngineOptions, InferParams, NoiseSource};
+use imle_vla::model::names::{expected_tensors, Part};
 use imle_vla::model::pi05::JointInputs;
-use imle_vla::model::weights::{expected_tensors, Checkpoint, Part};
 use imle_vla::model::Pi05Config;
 use imle_vla::train::lerobot::{Dataset, ImageStorage};
 use imle_vla::train::mini;

@@ -11,9 +11,10 @@ use rand::rngs::StdRng;
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
 
-use super::config::{CheckpointConfig, HeadsConfig, ModelSpec, PromptStyle};
+use crate::checkpoint::{CheckpointConfig, CimleHeadConfig, HeadsConfig, ModelSpec, PromptStyle};
 use crate::model::config::{GemmaConfig, Pi05Config, SiglipConfig};
-use crate::model::weights::expected_tensors;
+use crate::model::names::{expected_tensors, Part};
+use crate::model::CimleOutput;
 use crate::preprocess::norm_stats::{NormStats, Stats};
 use crate::preprocess::tokenizer::build_demo_tokenizer;
 
@@ -78,12 +79,32 @@ pub fn random_weights(cfg: &Pi05Config, seed: u64) -> Result<HashMap<String, Ten
     Ok(out)
 }
 
-/// Write the demo checkpoint (config.json, model.safetensors, tokenizer.json, norm_stats.json).
+/// The file of the demo's own cIMLE head (random, like the rest of the demo).
+pub const CIMLE_HEAD_FILE: &str = "cimle.safetensors";
+
+/// Write a head file (expert, action projections, time MLP) of `cfg` with weights drawn from
+/// `seed`: a cIMLE head of its own for models with random weights, so the one-step head is not
+/// the flow expert read as if it were one.
+pub fn write_head_file(path: &Path, cfg: &Pi05Config, seed: u64) -> Result<()> {
+    let heads: std::collections::HashSet<String> = expected_tensors(cfg)
+        .into_iter()
+        .filter(|(_, _, p)| *p == Part::Head)
+        .map(|(n, _, _)| n)
+        .collect();
+    let mut w = random_weights(cfg, seed)?;
+    w.retain(|n, _| heads.contains(n));
+    candle_core::safetensors::save(&w, path)?;
+    Ok(())
+}
+
+/// Write the demo checkpoint (config.json, model.safetensors, a cIMLE head file,
+/// tokenizer.json, norm_stats.json).
 pub fn write_demo_checkpoint(dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let cfg = demo_config();
     let weights = random_weights(&cfg, 0)?;
     candle_core::safetensors::save(&weights, dir.join("model.safetensors"))?;
+    write_head_file(&dir.join(CIMLE_HEAD_FILE), &cfg, 1)?;
     build_demo_tokenizer()
         .save(dir.join("tokenizer.json"), false)
         .map_err(|e| anyhow::anyhow!("cannot write tokenizer.json: {e}"))?;
@@ -105,7 +126,13 @@ pub fn write_demo_checkpoint(dir: &Path) -> Result<()> {
         model_id: "imle-vla-demo".into(),
         model: ModelSpec::Explicit(Box::new(cfg)),
         weights: "model.safetensors".into(),
-        heads: HeadsConfig::default(),
+        heads: HeadsConfig {
+            cimle: Some(CimleHeadConfig {
+                weights: Some(CIMLE_HEAD_FILE.into()),
+                output: CimleOutput::Direct,
+            }),
+            ..HeadsConfig::default()
+        },
         default_head: Some("cimle".into()),
         tokenizer: "tokenizer.json".into(),
         max_token_len: 200,
@@ -113,6 +140,10 @@ pub fn write_demo_checkpoint(dir: &Path) -> Result<()> {
         state_in_prompt: true,
         state_pad_to: None,
         prompt_style: PromptStyle::Openpi,
+        weight_set: None,
+        lora: None,
+        robot_layout: None,
+        norm_stats: Some("norm_stats.json".into()),
     }
     .save(dir)?;
     // Readable by every user (the files may be baked into an image and served by another user).

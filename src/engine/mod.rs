@@ -5,12 +5,12 @@
 //! prepared requests and each head over its rows; it blocks, so it belongs on model threads.
 
 pub mod builtin;
-mod config;
 pub mod demo;
+pub mod inspect;
 mod noise;
 mod types;
 
-pub use config::{
+pub use crate::checkpoint::{
     CheckpointConfig, CimleHeadConfig, FlowHeadConfig, HeadsConfig, ModelSpec, PromptStyle,
 };
 pub use types::*;
@@ -21,8 +21,13 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device, Tensor};
 
-use crate::model::weights::{Checkpoint, Part};
-use crate::model::{ActionHead, CimleHead, FlowHead, Pi05Backbone, Pi05Config, PrefixInputs};
+use crate::checkpoint::{
+    self, Checkpoint, DetectOptions, Detected, ExpertRole, TensorTable, WeightSet, TOKENIZER_FIX,
+};
+use crate::model::names::Part;
+use crate::model::{
+    ActionHead, CimleHead, CimleOutput, FlowHead, Pi05Backbone, Pi05Config, PrefixInputs,
+};
 use crate::preprocess::image as img;
 use crate::preprocess::norm_stats::{self, NormStats, QuantileEps};
 use crate::preprocess::prompt::{self, PromptFormat};
@@ -38,8 +43,16 @@ pub fn default_model_dir() -> PathBuf {
 /// Options of `Engine::load` that are not part of the checkpoint.
 #[derive(Clone, Debug, Default)]
 pub struct EngineOptions {
-    /// A cimle head file that replaces the one config.json names.
+    /// A cimle head file that replaces the one config.json names (or adds a cimle head).
     pub cimle_weights: Option<PathBuf>,
+    /// How a head given by `cimle_weights` reads its output (default: the authors' `direct`).
+    pub cimle_output: Option<CimleOutput>,
+    /// The role of the main expert where the format does not record it.
+    pub expert_role: Option<ExpertRole>,
+    /// Main or EMA weights of a checkpoint holding both.
+    pub weight_set: Option<WeightSet>,
+    /// Whether the prompt carries the discretised state (overrides what the format implies).
+    pub state_in_prompt: Option<bool>,
     /// A robot preset that replaces the one config.json names.
     pub robot: Option<String>,
     /// A tokenizer.json to use instead of the checkpoint's.
@@ -92,6 +105,73 @@ pub struct Engine {
     prefix_group_tokens: usize,
 }
 
+/// The model a detected checkpoint describes: its sizes, the backbone and the heads, in the
+/// order cimle, flow (those present).
+pub struct LoadedModel {
+    pub cfg: Pi05Config,
+    pub backbone: Pi05Backbone,
+    pub heads: Vec<Box<dyn ActionHead>>,
+}
+
+/// Build the backbone and heads of `d` (every file checked and scanned first). This is the one
+/// path from a checkpoint folder to model objects; `Engine::load` and the parity tests use it.
+pub fn load_model(d: &Detected, dtype: DType, device: &Device) -> Result<LoadedModel> {
+    let (dir, ck) = (&d.dir, &d.config);
+    let cfg = ck.model.resolve()?;
+    let table = TensorTable::open(&dir.join(&ck.weights), ck.weight_set, ck.lora)?;
+    let main = Checkpoint::from_table(table, &cfg, None)?;
+    for name in &main.ignored {
+        tracing::debug!(tensor = %name, "unused tensor in checkpoint");
+    }
+    let backbone = main.backbone(&cfg, dtype, device)?;
+
+    // Each head's expert comes from its own file when one is named, else from the main file.
+    let expert_from = |file: Option<&str>| -> Result<_> {
+        let Some(f) = file else {
+            return Ok(main.expert(&cfg, dtype, device)?);
+        };
+        let path = dir.join(f); // an absolute `f` (a flag) replaces `dir`
+        let head_ck = Checkpoint::open(&path, &cfg, Some(Part::Head))?;
+        Ok(head_ck.expert(&cfg, dtype, device)?)
+    };
+    let mut heads: Vec<Box<dyn ActionHead>> = Vec::new();
+    if let Some(c) = &ck.heads.cimle {
+        let expert = expert_from(c.weights.as_deref()).context("loading the cimle head")?;
+        heads.push(Box::new(CimleHead::new("cimle", expert, c.output)?));
+    }
+    if let Some(f) = &ck.heads.flow {
+        let expert = expert_from(f.weights.as_deref()).context("loading the flow head")?;
+        heads.push(Box::new(FlowHead::new(
+            "flow",
+            expert,
+            f.default_steps,
+            f.max_steps,
+        )?));
+    }
+    if heads.is_empty() {
+        bail!("config.json enables no head");
+    }
+    Ok(LoadedModel {
+        cfg,
+        backbone,
+        heads,
+    })
+}
+
+/// The robot preset a checkpoint names, or the one its LeRobot features describe (`auto`).
+fn robot_preset(ck: &CheckpointConfig) -> Result<RobotPreset> {
+    if ck.robot == "auto" {
+        let l = ck
+            .robot_layout
+            .as_ref()
+            .context("robot `auto` needs the checkpoint's robot_layout (LeRobot features)")?;
+        let cams: Vec<String> = l.cameras.iter().map(|(k, _)| k.clone()).collect();
+        let (p, _) = RobotPreset::from_features(&cams, &l.state_key, l.state_dim, l.action_dim)?;
+        return Ok(p);
+    }
+    Ok(RobotPreset::by_name(&ck.robot)?)
+}
+
 fn device_and_dtype(force_cpu: bool) -> Result<(Device, DType)> {
     if !force_cpu && cfg!(feature = "cuda") {
         // bf16 weights and activations on the GPU; norms and softmax still accumulate in f32.
@@ -102,47 +182,55 @@ fn device_and_dtype(force_cpu: bool) -> Result<(Device, DType)> {
 }
 
 impl Engine {
-    /// Load a checkpoint directory: config.json, the weights, tokenizer.json, norm stats.
-    pub fn load(dir: &Path, opts: EngineOptions) -> Result<Engine> {
-        let ck = CheckpointConfig::load(dir)?;
-        let cfg = ck.model.resolve()?;
-        let (device, dtype) = device_and_dtype(opts.force_cpu)?;
-        let weights = dir.join(&ck.weights);
-        let main = Checkpoint::open(&weights, &cfg, None)?;
-        for name in &main.ignored {
-            tracing::debug!(tensor = %name, "unused tensor in checkpoint");
+    /// What the folder holds, told from its files as they are (no loading of weights).
+    pub fn detect(dir: &Path, opts: &EngineOptions) -> Result<Detected> {
+        let mut d = checkpoint::detect(
+            dir,
+            &DetectOptions {
+                expert_role: opts.expert_role,
+                weight_set: opts.weight_set,
+                state_in_prompt: opts.state_in_prompt,
+            },
+        )?;
+        if let Some(p) = &opts.cimle_weights {
+            let c = d.config.heads.cimle.get_or_insert_with(Default::default);
+            let p = std::path::absolute(p).unwrap_or_else(|_| p.clone());
+            c.weights = Some(p.display().to_string());
+            if let Some(o) = opts.cimle_output {
+                c.output = o;
+            }
         }
-        let backbone = main.backbone(&cfg, dtype, &device)?;
+        if let Some(t) = &opts.tokenizer {
+            let t = &std::path::absolute(t).unwrap_or_else(|_| t.clone());
+            d.config.tokenizer = t.display().to_string();
+            d.missing.retain(|m| !m.what.starts_with("tokenizer"));
+            if !t.is_file() {
+                d.missing.push(checkpoint::Missing {
+                    what: format!("tokenizer ({} not found)", t.display()),
+                    fix: TOKENIZER_FIX.into(),
+                });
+            }
+        }
+        if let Some(r) = &opts.robot {
+            d.config.robot = r.clone();
+        }
+        Ok(d)
+    }
 
-        // Each head's expert comes from its own file when one is named, else from the main file.
-        let expert_from = |file: Option<&str>, override_path: Option<&Path>| -> Result<_> {
-            let path = match (override_path, file) {
-                (Some(p), _) => p.to_path_buf(),
-                (None, Some(f)) => dir.join(f),
-                (None, None) => return Ok(main.expert(&cfg, dtype, &device)?),
-            };
-            let head_ck = Checkpoint::open(&path, &cfg, Some(Part::Head))?;
-            Ok(head_ck.expert(&cfg, dtype, &device)?)
-        };
-        let mut heads: Vec<Box<dyn ActionHead>> = Vec::new();
-        if let Some(c) = &ck.heads.cimle {
-            let expert = expert_from(c.weights.as_deref(), opts.cimle_weights.as_deref())
-                .context("loading the cimle head")?;
-            heads.push(Box::new(CimleHead::new("cimle", expert, c.output)?));
+    /// Load a checkpoint directory: config.json (any format `checkpoint::detect` knows), the
+    /// weights, the tokenizer, norm stats.
+    pub fn load(dir: &Path, opts: EngineOptions) -> Result<Engine> {
+        let detected = Self::detect(dir, &opts)?;
+        for line in inspect::summary_lines(&detected) {
+            tracing::info!(checkpoint = %dir.display(), "{line}");
         }
-        if let Some(f) = &ck.heads.flow {
-            let expert =
-                expert_from(f.weights.as_deref(), None).context("loading the flow head")?;
-            heads.push(Box::new(FlowHead::new(
-                "flow",
-                expert,
-                f.default_steps,
-                f.max_steps,
-            )?));
-        }
-        if heads.is_empty() {
-            bail!("config.json enables no head");
-        }
+        let (device, dtype) = device_and_dtype(opts.force_cpu)?;
+        let LoadedModel {
+            cfg,
+            backbone,
+            heads,
+        } = load_model(&detected, dtype, &device)?;
+        let ck = &detected.config;
         let default_name = ck
             .default_head
             .clone()
@@ -152,16 +240,9 @@ impl Engine {
             .position(|h| h.name() == default_name)
             .with_context(|| format!("default_head `{default_name}` is not an enabled head"))?;
 
-        let tok_path = opts
-            .tokenizer
-            .clone()
-            .unwrap_or_else(|| dir.join(&ck.tokenizer));
+        let tok_path = dir.join(&ck.tokenizer);
         if !tok_path.is_file() {
-            bail!(
-                "no tokenizer at {}: put PaliGemma's tokenizer.json beside the weights (LeRobot and \
-                 openpi checkpoints do not ship it) or pass --tokenizer",
-                tok_path.display()
-            );
+            bail!("no tokenizer at {}: {TOKENIZER_FIX}", tok_path.display());
         }
         let tokenizer = PromptTokenizer::from_file(&tok_path, ck.max_token_len)
             .map_err(|e| anyhow::anyhow!("tokenizer {}: {e}", tok_path.display()))?;
@@ -173,14 +254,14 @@ impl Engine {
                 cfg.vocab_size
             );
         }
-        let (stats, quantile_eps) = match NormStats::load_dir_with_source(dir)
-            .map_err(|e| anyhow::anyhow!("norm stats in {}: {e}", dir.display()))?
-        {
-            Some((s, src)) => (Some(s), src.quantile_eps()),
+        let (stats, quantile_eps) = match &ck.norm_stats {
+            Some(p) => {
+                let (s, src) = NormStats::load_file_with_source(&dir.join(p))?;
+                (Some(s), src.quantile_eps())
+            }
             None => (None, QuantileEps::Openpi),
         };
-        let robot_name = opts.robot.clone().unwrap_or_else(|| ck.robot.clone());
-        let mut robot = RobotPreset::by_name(&robot_name).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let mut robot = robot_preset(ck)?;
         if robot.action_dim == 0 || robot.action_dim > cfg.action_dim {
             robot.action_dim = cfg.action_dim;
         }
@@ -206,6 +287,7 @@ impl Engine {
                     name: h.name().into(),
                     default_steps: h.default_steps(),
                     max_steps: h.max_steps(),
+                    output: h.output().to_string(),
                 })
                 .collect(),
             default_head: heads[default_head].name().to_string(),
@@ -220,6 +302,12 @@ impl Engine {
             max_prompt_tokens: ck.max_token_len,
             max_flow_steps: heads.iter().map(|h| h.max_steps()).max().unwrap_or(1),
             robot: robot.name.clone(),
+            checkpoint_format: detected.format.as_str().to_string(),
+            weights: match ck.weight_set {
+                Some(s) => s.as_str().to_string(),
+                None if ck.weights == "model_ema.safetensors" => "ema".into(),
+                None => "single".into(),
+            },
         };
         Ok(Engine {
             cfg,
@@ -271,6 +359,16 @@ impl Engine {
                 .position(|h| h.name() == n)
                 .ok_or_else(|| {
                     let known: Vec<&str> = self.heads.iter().map(|h| h.name()).collect();
+                    if n == "cimle" {
+                        return EngineError::not_found(format!(
+                            "this model has no cIMLE head (heads: {}): its checkpoint holds no \
+                             trained one-step generator. Ask for head `flow` with `flow_steps: 1` \
+                             for a one-step flow sample, or add a cIMLE head: serve with \
+                             --cimle-weights FILE (a head from `imle-vla train`), or pair an \
+                             IMLE-VLA checkpoint with this one by `imle-vla compose`",
+                            known.join(", ")
+                        ));
+                    }
                     EngineError::not_found(format!(
                         "unknown head `{n}`; this model has: {}",
                         known.join(", ")

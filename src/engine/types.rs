@@ -107,15 +107,17 @@ impl fmt::Display for EngineError {
 impl std::error::Error for EngineError {}
 
 /// A head as the metadata describes it.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct HeadInfo {
     pub name: String,
     pub default_steps: u32,
     pub max_steps: u32,
+    /// How the action is read: `direct` or `residual` (cimle), `euler` (flow).
+    pub output: String,
 }
 
 /// What the loaded model expects.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct ModelMetadata {
     pub model_id: String,
     pub heads: Vec<HeadInfo>,
@@ -134,6 +136,10 @@ pub struct ModelMetadata {
     pub state_dim: usize,
     pub max_prompt_tokens: usize,
     pub max_flow_steps: u32,
-    /// Robot preset of the checkpoint ("droid", "libero", "generic" or "point2d").
+    /// Robot preset of the checkpoint ("droid", "libero", "generic", "point2d", "lerobot").
     pub robot: String,
+    /// The checkpoint format detected (`checkpoint::Format::as_str`).
+    pub checkpoint_format: String,
+    /// Which weights are served: `main`, `ema` or `single` (a file with one set).
+    pub weights: String,
 }

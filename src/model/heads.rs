@@ -16,21 +16,20 @@ pub trait ActionHead: Send + Sync {
     /// Largest number of steps a request may ask for.
     fn max_steps(&self) -> u32;
     fn expert(&self) -> &ActionExpert;
+    /// How the action is read (`direct`, `residual` or `euler`), for the metadata.
+    fn output(&self) -> &'static str;
     /// Actions in the model's normalised space, `[R, H, D]`, from the initial noise `[R, H, D]`.
     fn sample(&self, ctx: &SuffixContext, noise: &Tensor, steps: Option<u32>) -> Result<Tensor>;
 }
 
-/// The Euler schedule of the reference: `t` from 1 down by `dt = -1/N` in f32, while
-/// `t >= -dt/2` (so rounding in `t` never adds or drops a step compared with it).
+/// The Euler schedule of the reference: `dt = -1/N` and, for step k, `t_k = 1 + k * dt` computed
+/// afresh in double precision and rounded once to f32, as LeRobot's `sample_actions` does.
+/// Accumulating `t += dt` in f32 drifts by a few ulps over the steps, and the velocity is
+/// sensitive to t (measured on the pi05-tiny fixture: ~2e-5 at 10 steps, ~1e-4 at 50).
 pub fn euler_times(steps: u32) -> (f32, Vec<f32>) {
-    let dt = (-1.0f64 / steps as f64) as f32;
-    let mut t = 1.0f32;
-    let mut out = Vec::with_capacity(steps as usize);
-    while t >= -dt / 2.0 {
-        out.push(t);
-        t += dt;
-    }
-    (dt, out)
+    let dt = -1.0f64 / steps as f64;
+    let times = (0..steps).map(|k| (1.0 + k as f64 * dt) as f32).collect();
+    (dt as f32, times)
 }
 
 /// A cached schedule: `dt` and the time conditioning of every step.
@@ -118,6 +117,9 @@ impl ActionHead for FlowHead {
     fn expert(&self) -> &ActionExpert {
         &self.expert
     }
+    fn output(&self) -> &'static str {
+        "euler"
+    }
 
     fn sample(&self, ctx: &SuffixContext, noise: &Tensor, steps: Option<u32>) -> Result<Tensor> {
         let n = steps.unwrap_or(self.default_steps);
@@ -134,15 +136,49 @@ impl ActionHead for FlowHead {
     }
 }
 
-/// How the one-step generator's output is read.
+/// How the one-step generator's output is read. This enum and [`CimleOutput::apply`] are the one
+/// home of the rule; the engine and the trainer both go through it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum CimleOutput {
-    /// `z - v(z, 1)`: one Euler step from the flow head's start (the public pi0.5 port).
+    /// `action_out_proj(expert output)` at t = 1 read directly as the action chunk: the IMLE-VLA
+    /// authors' definition (`sample_actions_imle` in their LeRobot and JAX forks), so what their
+    /// checkpoints expect.
     #[default]
-    Residual,
-    /// `action_out_proj` read as the action directly (t still fixed at 1).
     Direct,
+    /// `z - v(z, 1)`: one Euler step from the flow head's start. Only for heads trained that way
+    /// (a head's config names it; the built-in miniature's m = 2 head is one).
+    Residual,
+}
+
+impl std::str::FromStr for CimleOutput {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "direct" => Ok(CimleOutput::Direct),
+            "residual" => Ok(CimleOutput::Residual),
+            other => Err(format!(
+                "unknown cimle output `{other}` (expected direct or residual)"
+            )),
+        }
+    }
+}
+
+impl CimleOutput {
+    /// The action chunk from the noise `z` and the expert's output `v` at t = 1.
+    pub fn apply(self, z: &Tensor, v: Tensor) -> Result<Tensor> {
+        match self {
+            CimleOutput::Direct => Ok(v),
+            CimleOutput::Residual => z - v,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CimleOutput::Direct => "direct",
+            CimleOutput::Residual => "residual",
+        }
+    }
 }
 
 /// The cIMLE generator: one expert pass at t = 1.
@@ -165,17 +201,14 @@ impl CimleHead {
         })
     }
 
-    pub fn output(&self) -> CimleOutput {
+    pub fn output_mode(&self) -> CimleOutput {
         self.output
     }
 
     /// The generator `G(prefix, z)` in the model's normalised space.
     pub fn generate(&self, ctx: &SuffixContext, z: &Tensor) -> Result<Tensor> {
         let v = self.expert.velocity(ctx, z, &self.cond)?;
-        match self.output {
-            CimleOutput::Residual => z - v,
-            CimleOutput::Direct => Ok(v),
-        }
+        self.output.apply(z, v)
     }
 }
 
@@ -191,6 +224,9 @@ impl ActionHead for CimleHead {
     }
     fn expert(&self) -> &ActionExpert {
         &self.expert
+    }
+    fn output(&self) -> &'static str {
+        self.output.as_str()
     }
 
     fn sample(&self, ctx: &SuffixContext, noise: &Tensor, steps: Option<u32>) -> Result<Tensor> {

@@ -8,11 +8,11 @@ pub mod gemma;
 pub mod heads;
 pub mod kernels;
 pub mod layers;
+pub mod names;
 pub mod pi05;
 pub mod siglip;
 #[cfg(test)]
 pub(crate) mod test_support;
-pub mod weights;
 
 pub use config::{GemmaConfig, Pi05Config, SiglipConfig};
 pub use heads::{ActionHead, CimleHead, CimleOutput, FlowHead};

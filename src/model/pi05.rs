@@ -11,8 +11,8 @@ use super::attention::{
 use super::config::Pi05Config;
 use super::gemma::{GemmaLayer, LayerModulation};
 use super::layers::{swish, AdaRmsNorm, Linear, Modulation, RmsNorm};
+use super::names;
 use super::siglip::SiglipVision;
-use super::weights::names;
 
 /// The longest sequence the RoPE table covers: three cameras, a generous prompt, the chunk.
 fn max_positions(cfg: &Pi05Config) -> usize {

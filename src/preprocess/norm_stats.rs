@@ -233,6 +233,27 @@ impl NormStats {
         Ok(None)
     }
 
+    /// Read the stats file `path`: LeRobot's `policy_preprocessor*.json`, else openpi's
+    /// `norm_stats.json` layout.
+    pub fn load_file_with_source(path: &Path) -> Result<(NormStats, StatsSource), PreprocessError> {
+        let is_lerobot = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with("policy_preprocessor") && n.ends_with(".json"));
+        if is_lerobot {
+            let (stats, path, eps) = Self::load_lerobot(path)?;
+            Ok((stats, StatsSource::LeRobot { path, eps }))
+        } else {
+            let stats = Self::load_openpi(path)?;
+            Ok((
+                stats,
+                StatsSource::Openpi {
+                    path: path.to_path_buf(),
+                },
+            ))
+        }
+    }
+
     /// Read an openpi `norm_stats.json`.
     pub fn load_openpi(path: &Path) -> Result<NormStats, PreprocessError> {
         let where_ = path.display();

@@ -102,6 +102,68 @@ impl RobotPreset {
         }
     }
 
+    /// The robot a LeRobot config's features describe: `cameras` (feature keys, in the order
+    /// LeRobot feeds them to the model, i.e. model slots 0, 1, 2), the state length and the action
+    /// width. DROID-shaped (8 state, 8 actions) and LIBERO-shaped (8 state, 7 actions) features
+    /// with an exterior view first get those presets, so openpi's clients work as they are; any
+    /// other robot gets a preset whose keys are the feature names. Returns the preset and why.
+    pub fn from_features(
+        cameras: &[String],
+        state_key: &str,
+        state_dim: usize,
+        action_dim: usize,
+    ) -> Result<(Self, String), PreprocessError> {
+        if cameras.is_empty() || cameras.len() > MODEL_SLOTS.len() {
+            return Err(PreprocessError::new(format!(
+                "the checkpoint's features list {} cameras; pi0.5 has {} camera slots",
+                cameras.len(),
+                MODEL_SLOTS.len()
+            )));
+        }
+        let wrist_first = cameras[0].contains("wrist");
+        let two_views = cameras.len() >= 2;
+        let named = |p: Self, why: &str| {
+            let order: Vec<String> = p
+                .cameras
+                .iter()
+                .zip(cameras)
+                .map(|((key, slot), feat)| format!("{feat} -> {slot} (client key {key})"))
+                .collect();
+            (p, format!("{why}; cameras {}", order.join(", ")))
+        };
+        if two_views && !wrist_first && state_dim == 8 && action_dim == 8 {
+            return Ok(named(
+                Self::droid(),
+                "preset `droid` from the features (8-dim state, 8 actions)",
+            ));
+        }
+        if two_views && !wrist_first && state_dim == 8 && action_dim == 7 {
+            return Ok(named(
+                Self::libero(),
+                "preset `libero` from the features (8-dim state, 7 actions)",
+            ));
+        }
+        let p = Self {
+            name: "lerobot".into(),
+            cameras: cameras
+                .iter()
+                .zip(MODEL_SLOTS)
+                .map(|(k, slot)| (k.clone(), slot.to_string()))
+                .collect(),
+            state_keys: if state_dim == 0 {
+                vec![]
+            } else {
+                vec![(state_key.to_string(), state_dim)]
+            },
+            action_dim,
+            prompt_key: "prompt".into(),
+        };
+        let why = format!(
+            "preset `lerobot` from the features ({state_dim}-dim state, {action_dim} actions): the              feature names are the observation keys"
+        );
+        Ok(named(p, &why))
+    }
+
     /// Total state length (0 when the preset takes no state).
     pub fn state_dim(&self) -> usize {
         self.state_keys.iter().map(|(_, n)| n).sum()

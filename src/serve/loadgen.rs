@@ -75,8 +75,9 @@ pub fn write_preset_checkpoint(dir: &std::path::Path, preset: &str) -> anyhow::R
         .with_context(|| format!("unknown model preset `{preset}`"))?;
     demo::write_demo_checkpoint(dir)?;
     let weights = demo::random_weights(&cfg, 0)?;
-    let mut ck = CheckpointConfig::load(dir)?;
+    let mut ck = CheckpointConfig::load_native(dir)?;
     candle_core::safetensors::save(&weights, dir.join(&ck.weights))?;
+    demo::write_head_file(&dir.join(demo::CIMLE_HEAD_FILE), &cfg, 1)?;
     ck.model = ModelSpec::Preset(preset.to_string());
     ck.model_id = format!("{preset}-random");
     ck.save(dir)

@@ -93,6 +93,7 @@ impl<M: PolicyModel> AppState<M> {
                     name: h.name.clone(),
                     default_steps: h.default_steps,
                     max_steps: h.max_steps,
+                    output: h.output.clone(),
                 })
                 .collect(),
             default_head: m.default_head.clone(),
@@ -110,6 +111,8 @@ impl<M: PolicyModel> AppState<M> {
             max_message_bytes: self.limits.max_message_bytes as u64,
             max_batch_size: self.batcher.config().max_batch_size as u32,
             robot: m.robot.clone(),
+            checkpoint_format: m.checkpoint_format.clone(),
+            weights: m.weights.clone(),
         }
     }
 }

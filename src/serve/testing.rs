@@ -23,11 +23,13 @@ pub fn test_metadata() -> ModelMetadata {
                 name: "cimle".into(),
                 default_steps: 1,
                 max_steps: 1,
+                output: "direct".into(),
             },
             HeadInfo {
                 name: "flow".into(),
                 default_steps: 10,
                 max_steps: 10,
+                output: "euler".into(),
             },
         ],
         default_head: "cimle".into(),
@@ -46,6 +48,7 @@ pub fn test_metadata() -> ModelMetadata {
         max_prompt_tokens: 48,
         max_flow_steps: 10,
         robot: "droid".into(),
+        ..Default::default()
     }
 }
 

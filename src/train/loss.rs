@@ -45,10 +45,7 @@ pub fn mse(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
 
 /// The cIMLE generator's output from the expert's velocity at t = 1.
 pub fn generator_output(z: &Tensor, v: Tensor, output: CimleOutput) -> Result<Tensor> {
-    match output {
-        CimleOutput::Residual => z - v,
-        CimleOutput::Direct => Ok(v),
-    }
+    output.apply(z, v)
 }
 
 /// pi0.5's flow-matching point: `x_t = t * noise + (1 - t) * actions` and the target velocity

@@ -57,9 +57,11 @@ impl SampleEncoder {
         let tok_path = dir.join(&ck.tokenizer);
         let tokenizer = PromptTokenizer::from_file(&tok_path, ck.max_token_len)
             .map_err(|e| anyhow::anyhow!("tokenizer {}: {e}", tok_path.display()))?;
-        let (stats, src) = NormStats::load_dir_with_source(dir)
-            .map_err(|e| anyhow::anyhow!("norm stats in {}: {e}", dir.display()))?
+        let ns = ck
+            .norm_stats
+            .as_ref()
             .with_context(|| format!("{} has no norm stats; training needs them", dir.display()))?;
+        let (stats, src) = NormStats::load_file_with_source(&dir.join(ns))?;
         Ok(Self {
             cfg,
             tokenizer,

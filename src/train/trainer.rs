@@ -15,9 +15,10 @@ use serde::{Deserialize, Serialize};
 use super::loss;
 use super::optim::{self, AdamW, AdamWConfig, Ema};
 use super::sample::Sample;
+use crate::checkpoint::Checkpoint;
 use crate::model::attention::{LayerKv, PrefixCache};
+use crate::model::names::{expected_tensors, Part};
 use crate::model::pi05::JointInputs;
-use crate::model::weights::{expected_tensors, Checkpoint, Part};
 use crate::model::{ActionExpert, CimleOutput, Pi05Backbone, Pi05Config, PrefixInputs};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]

@@ -151,9 +151,11 @@ pub fn write_config(dir: &Path, flow: Option<&str>, cimle: Option<&str>) -> Resu
                 max_steps: 50,
                 weights: flow.map(String::from),
             }),
+            // The output rule the miniature's heads are trained with (`reproduce` trains and
+            // evaluates them as residual heads); recorded so serving reads them the same way.
             cimle: Some(CimleHeadConfig {
                 weights: cimle.map(String::from),
-                output: Default::default(),
+                output: crate::model::CimleOutput::Residual,
             }),
         },
         default_head: Some("cimle".into()),
@@ -163,6 +165,10 @@ pub fn write_config(dir: &Path, flow: Option<&str>, cimle: Option<&str>) -> Resu
         state_in_prompt: true,
         state_pad_to: None,
         prompt_style: PromptStyle::Openpi,
+        weight_set: None,
+        lora: None,
+        robot_layout: None,
+        norm_stats: Some("norm_stats.json".into()),
     }
     .save(dir)
 }

@@ -11,7 +11,8 @@ use serde::Serialize;
 
 use super::eval::{self, ClosedLoop, SampleMetrics};
 use super::{init_checkpoint, make_dataset, mini_config, plot, task, write_config};
-use crate::model::weights::{Checkpoint, Part};
+use crate::checkpoint::Checkpoint;
+use crate::model::names::Part;
 use crate::model::{ActionHead, CimleHead, CimleOutput, FlowHead};
 use crate::train::run::{self, RunOptions, HEAD_FILE, MODEL_FILE};
 use crate::train::trainer::{Objective, TrainConfig};

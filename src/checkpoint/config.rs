@@ -1,14 +1,13 @@
-//! `config.json` beside the weights: which model sizes, which files, which heads, which robot.
-//!
-//! Our own format (written by `init-demo` and the trainer) is read as is. A LeRobot pi0.5
-//! `config.json` (`"type": "pi05"`) is recognised and translated, so a LeRobot model directory
-//! can be served directly.
+//! Our own `config.json`: which model sizes, which files, which heads, which robot. It is what
+//! `init-demo`, the trainer and `compose` write, and what every other format is translated into
+//! (`super::formats`), so the engine reads one description whatever arrived.
 
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 
+use super::tensors::{LoraScale, WeightSet};
 use crate::model::{CimleOutput, Pi05Config};
 
 /// Model sizes: a preset name (`pi05_droid`, ...) or every size spelled out.
@@ -47,8 +46,11 @@ pub struct FlowHeadConfig {
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CimleHeadConfig {
+    /// A separate head file; default: the main weights' expert (an IMLE-trained checkpoint).
     #[serde(default)]
     pub weights: Option<String>,
+    /// How the expert's output is read: `direct` (the authors' definition, the default) or
+    /// `residual` (`z - v(z, 1)`, for heads trained that way).
     #[serde(default)]
     pub output: CimleOutput,
 }
@@ -72,11 +74,13 @@ pub struct HeadsConfig {
     pub cimle: Option<CimleHeadConfig>,
 }
 
+/// Without a `heads` entry a checkpoint offers the flow head only: a cIMLE head is served only
+/// when one was trained and named (its own file, or the main expert of an IMLE checkpoint).
 impl Default for HeadsConfig {
     fn default() -> Self {
         Self {
             flow: Some(FlowHeadConfig::default()),
-            cimle: Some(CimleHeadConfig::default()),
+            cimle: None,
         }
     }
 }
@@ -118,6 +122,30 @@ pub struct CheckpointConfig {
     pub state_pad_to: Option<usize>,
     #[serde(default)]
     pub prompt_style: PromptStyle,
+    /// Which copy to read from a main weights file holding both `model.*` and `model_ema.*`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weight_set: Option<WeightSet>,
+    /// LoRA factors in the weights are merged with this scaling at load.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lora: Option<LoraScale>,
+    /// The norm stats file, relative to the folder (found at load when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub norm_stats: Option<String>,
+    /// Camera keys, state and action sizes when `robot` is `auto` (LeRobot's features).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub robot_layout: Option<RobotLayout>,
+}
+
+/// A robot described by a LeRobot config's features: camera keys in slot order, the state and
+/// action sizes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobotLayout {
+    /// `(client key, model slot)`.
+    pub cameras: Vec<(String, String)>,
+    pub state_key: String,
+    pub state_dim: usize,
+    pub action_dim: usize,
 }
 
 fn default_model_id() -> String {
@@ -146,7 +174,8 @@ fn default_max_flow_steps() -> u32 {
 }
 
 impl CheckpointConfig {
-    pub fn load(dir: &Path) -> Result<Self> {
+    /// Read our own `config.json` from `dir` (other formats: `super::detect`).
+    pub fn load_native(dir: &Path) -> Result<Self> {
         let path = dir.join("config.json");
         let text = std::fs::read_to_string(&path).with_context(|| {
             format!(
@@ -154,53 +183,17 @@ impl CheckpointConfig {
                 path.display()
             )
         })?;
-        let value: serde_json::Value = serde_json::from_str(&text)
-            .with_context(|| format!("{} is not valid JSON", path.display()))?;
-        if value.get("type").and_then(|t| t.as_str()) == Some("pi05") {
-            return Self::from_lerobot(&value, dir)
-                .with_context(|| format!("translating LeRobot {}", path.display()));
-        }
-        serde_json::from_value(value)
+        Self::from_json(&text)
             .with_context(|| format!("{} does not describe a model", path.display()))
     }
 
-    /// LeRobot's `PI05Config` as saved by `save_pretrained`.
-    fn from_lerobot(v: &serde_json::Value, dir: &Path) -> Result<Self> {
-        let get_str = |k: &str, d: &str| v.get(k).and_then(|x| x.as_str()).unwrap_or(d).to_string();
-        let get_usize = |k: &str, d: usize| {
-            v.get(k)
-                .and_then(|x| x.as_u64())
-                .map(|x| x as usize)
-                .unwrap_or(d)
-        };
-        if get_str("paligemma_variant", "gemma_2b") != "gemma_2b"
-            || get_str("action_expert_variant", "gemma_300m") != "gemma_300m"
-        {
-            bail!("only the gemma_2b / gemma_300m pi0.5 variants are supported");
-        }
-        let mut cfg = Pi05Config::pi05(get_usize("chunk_size", 50));
-        cfg.action_dim = get_usize("max_action_dim", 32);
-        let steps = get_usize("num_inference_steps", 10) as u32;
-        let _ = dir;
-        Ok(Self {
-            model_id: "lerobot-pi05".into(),
-            model: ModelSpec::Explicit(Box::new(cfg)),
-            weights: default_weights(),
-            heads: HeadsConfig {
-                flow: Some(FlowHeadConfig {
-                    default_steps: steps,
-                    ..Default::default()
-                }),
-                cimle: Some(CimleHeadConfig::default()),
-            },
-            default_head: None,
-            tokenizer: default_tokenizer(),
-            max_token_len: get_usize("tokenizer_max_length", 200),
-            robot: "generic".into(),
-            state_in_prompt: true,
-            state_pad_to: None,
-            prompt_style: PromptStyle::Lerobot,
-        })
+    pub fn from_json(text: &str) -> Result<Self> {
+        Ok(serde_json::from_str(text)?)
+    }
+
+    /// Any supported checkpoint folder, translated into this description.
+    pub fn load(dir: &Path) -> Result<Self> {
+        Ok(super::detect(dir, &super::DetectOptions::default())?.config)
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
