@@ -16,7 +16,7 @@ import time
 import uuid
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import grpc
 import numpy as np
@@ -106,6 +106,46 @@ class ServerMetadata:
         return tuple(h.name for h in self.heads)
 
 
+ImageFormat = Literal["raw", "jpeg", "png"]
+IMAGE_FORMATS: tuple[str, ...] = ("raw", "jpeg", "png")
+
+
+@dataclass
+class ImageTraffic:
+    """Camera bytes a client sent, and what the same views would have cost as raw RGB."""
+
+    images: int = 0
+    raw_bytes: int = 0
+    sent_bytes: int = 0
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False, compare=False)
+
+    def add(self, raw: int, sent: int) -> None:
+        with self._lock:
+            self.images += 1
+            self.raw_bytes += raw
+            self.sent_bytes += sent
+
+    @property
+    def saved_fraction(self) -> float:
+        return 1.0 - self.sent_bytes / self.raw_bytes if self.raw_bytes else 0.0
+
+    def summary(self, requests_per_s: float | None = None) -> str:
+        """One line: bytes sent vs raw, the share saved, and Mbit/s at a request rate if given."""
+        if not self.images:
+            return "no images sent"
+        line = (
+            f"{self.images} images: sent {self.sent_bytes / 1e6:.2f} MB instead of "
+            f"{self.raw_bytes / 1e6:.2f} MB raw ({100.0 * self.saved_fraction:.1f}% saved)"
+        )
+        if requests_per_s:
+            per_image = 8.0 * requests_per_s / 1e6 / self.images
+            line += (
+                f"; at {requests_per_s:g} requests/s: {self.sent_bytes * per_image:.1f} Mbit/s "
+                f"instead of {self.raw_bytes * per_image:.1f}"
+            )
+        return line
+
+
 @dataclass
 class InferResult:
     """One action chunk and how it was produced."""
@@ -130,8 +170,17 @@ def build_request(
     initial_noise: npt.ArrayLike | None = None,
     deadline_s: float | None = None,
     request_id: str | None = None,
+    image_format: str = "raw",
+    jpeg_quality: int = 90,
+    traffic: ImageTraffic | None = None,
 ) -> policy_pb2.InferRequest:
-    """Turn an observation (ours, or a DROID/LIBERO/native dict) into an `InferRequest`."""
+    """Turn an observation (ours, or a DROID/LIBERO/native dict) into an `InferRequest`.
+
+    `image_format`: "raw" (RGB bytes, exact), "jpeg" (lossy, `jpeg_quality` 1..100) or "png"
+    (lossless, compressed); the server decodes JPEG/PNG itself. `traffic` counts the bytes.
+    """
+    if image_format not in IMAGE_FORMATS:
+        raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
     o = obs if isinstance(obs, Observation) else from_openpi(obs)
     req = policy_pb2.InferRequest(
         request_id=request_id or uuid.uuid4().hex,
@@ -141,9 +190,23 @@ def build_request(
     )
     for name, img in o.images.items():
         h, w, _ = img.shape
-        req.images[name].raw.height = h
-        req.images[name].raw.width = w
-        req.images[name].raw.data = img.tobytes()
+        if image_format == "raw":
+            req.images[name].raw.height = h
+            req.images[name].raw.width = w
+            req.images[name].raw.data = img.tobytes()
+            sent = img.nbytes
+        else:
+            from imle_vla_client import image_tools
+
+            data = (
+                image_tools.encode_jpeg(img, jpeg_quality)
+                if image_format == "jpeg"
+                else image_tools.encode_png(img)
+            )
+            req.images[name].encoded = data
+            sent = len(data)
+        if traffic is not None:
+            traffic.add(img.nbytes, sent)
     if flow_steps is not None:
         req.flow_steps = flow_steps
     if seed is not None and initial_noise is not None:
@@ -207,7 +270,15 @@ class PolicyClient:
         api_key: str | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         credentials: grpc.ChannelCredentials | None = None,
+        image_format: str = "raw",
+        jpeg_quality: int = 90,
     ) -> None:
+        if image_format not in IMAGE_FORMATS:
+            raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
+        # How camera views go on the wire (see `build_request`), and what that has cost.
+        self.image_format = image_format
+        self.jpeg_quality = jpeg_quality
+        self.traffic = ImageTraffic()
         options = [
             ("grpc.max_send_message_length", max_message_bytes),
             ("grpc.max_receive_message_length", max_message_bytes),
@@ -283,6 +354,9 @@ class PolicyClient:
             seed=seed,
             initial_noise=initial_noise,
             deadline_s=deadline_s,
+            image_format=self.image_format,
+            jpeg_quality=self.jpeg_quality,
+            traffic=self.traffic,
         )
         # The client-side deadline leaves a little room beyond the server's budget so that the
         # server's own DEADLINE_EXCEEDED (with its message) arrives rather than a local timeout.
@@ -391,6 +465,9 @@ class InferSession:
             initial_noise=initial_noise,
             deadline_s=deadline_s,
             request_id=f"{self.session_id}-{self._count}",
+            image_format=self._client.image_format,
+            jpeg_quality=self._client.jpeg_quality,
+            traffic=self._client.traffic,
         )
         wait = self._client.timeout_s if deadline_s is None else deadline_s + 1.0
         with self._lock:

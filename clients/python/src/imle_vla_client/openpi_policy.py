@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import asdict
 from typing import Any
 
-from imle_vla_client.client import InferSession, PolicyClient, RetryPolicy
+from imle_vla_client.client import ImageTraffic, InferSession, PolicyClient, RetryPolicy
 from imle_vla_client.observation import from_openpi
 
 try:  # pragma: no cover - which branch runs depends on the environment
@@ -48,19 +48,26 @@ class ImleVlaPolicy(_BasePolicy):  # type: ignore[misc]
         host: str = "127.0.0.1",
         port: int = 50051,
         *,
-        head: str = "cimle",
+        head: str | None = "cimle",
         flow_steps: int | None = None,
         robot: str | None = None,
         client: PolicyClient | None = None,
         timeout_s: float = 30.0,
         retry: RetryPolicy | None = None,
         api_key: str | None = None,
+        image_format: str = "raw",
+        jpeg_quality: int = 90,
     ) -> None:
-        if head not in HEADS:
+        if head is not None and head not in HEADS:
             raise ValueError(f"head must be one of {HEADS}, got {head!r}")
         self._owns_client = client is None
         self._client = client or PolicyClient(
-            f"{host}:{port}", timeout_s=timeout_s, retry=retry or RetryPolicy(), api_key=api_key
+            f"{host}:{port}",
+            timeout_s=timeout_s,
+            retry=retry or RetryPolicy(),
+            api_key=api_key,
+            image_format=image_format,
+            jpeg_quality=jpeg_quality,
         )
         self.head = head
         self.flow_steps = flow_steps
@@ -69,6 +76,11 @@ class ImleVlaPolicy(_BasePolicy):  # type: ignore[misc]
         self._prev_total_ms: float | None = None
         # Forward passes requested so far (what ActionChunkBroker is meant to economise).
         self.requests_sent = 0
+
+    @property
+    def traffic(self) -> ImageTraffic:
+        """Camera bytes sent so far and their raw size (see `ImageTraffic.summary`)."""
+        return self._client.traffic
 
     def get_server_metadata(self) -> dict[str, Any]:
         """The server's metadata as a dict (as openpi's `WebsocketClientPolicy` offers)."""
