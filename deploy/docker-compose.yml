@@ -8,19 +8,36 @@
 name: imle-vla
 
 x-server-env: &server-env
+  # Every `imle-vla serve` flag has its IMLE_VLA_* variable here (deploy/check_env.py checks the
+  # list against src/cli.rs and `serve --help`). A variable with no value is taken from the shell
+  # (or deploy/.env) when set there, else left unset, so the server's own default applies.
   # Default: the built-in demo model baked into the image. For a real checkpoint, put its
   # directory under ./checkpoints and set IMLE_VLA_CHECKPOINT=/checkpoints/<dir>.
   IMLE_VLA_CHECKPOINT: ${IMLE_VLA_CHECKPOINT:-/models/default}
-  IMLE_VLA_HOST: 0.0.0.0
-  IMLE_VLA_GRPC_PORT: "50051"
-  IMLE_VLA_HTTP_PORT: "8080"
-  IMLE_VLA_WS_PORT: "8000"
-  # No value: taken from the shell (or deploy/.env) when set there, else left unset, so the
-  # server's own default applies.
+  IMLE_VLA_CONFIG:                # TOML file with any serve option (mount it, e.g. under /checkpoints)
+  IMLE_VLA_CIMLE_WEIGHTS:         # separate safetensors file for the cIMLE head
+  IMLE_VLA_ROBOT:                 # droid | libero | generic (overrides the checkpoint's)
+  IMLE_VLA_TOKENIZER:             # tokenizer.json (LeRobot/openpi folders ship none)
+  IMLE_VLA_CPU:                   # true: run on the CPU even in the CUDA image
+  IMLE_VLA_PREFIX_GROUP_TOKENS:
+  IMLE_VLA_HOST: ${IMLE_VLA_HOST:-0.0.0.0}
+  # Container ports; the host side is IMLE_VLA_*_HOST_PORT below.
+  IMLE_VLA_GRPC_PORT: ${IMLE_VLA_GRPC_PORT:-50051}
+  IMLE_VLA_HTTP_PORT: ${IMLE_VLA_HTTP_PORT:-8080}
+  IMLE_VLA_WS_PORT: ${IMLE_VLA_WS_PORT:-8000}
   IMLE_VLA_MAX_BATCH_SIZE:
   IMLE_VLA_MAX_QUEUE_DELAY_US:
   IMLE_VLA_QUEUE_CAPACITY:
+  IMLE_VLA_MODEL_THREADS:
+  IMLE_VLA_MAX_MESSAGE_BYTES:
   IMLE_VLA_API_KEY:
+  IMLE_VLA_API_KEY_FILE:
+  IMLE_VLA_PROTECT_HEALTH:        # true: the API key also guards /healthz, /readyz, /metrics
+  IMLE_VLA_TLS_CERT:
+  IMLE_VLA_TLS_KEY:
+  IMLE_VLA_DRAIN_DELAY_MS:
+  IMLE_VLA_SHUTDOWN_GRACE_S:
+  IMLE_VLA_LOG_FORMAT:            # text | json
   RUST_LOG: ${RUST_LOG:-info}
 
 services:
@@ -31,9 +48,9 @@ services:
     image: imle-vla:cpu
     environment: *server-env
     ports:
-      - "${IMLE_VLA_GRPC_HOST_PORT:-50051}:50051"
-      - "${IMLE_VLA_HTTP_HOST_PORT:-8080}:8080"
-      - "${IMLE_VLA_WS_HOST_PORT:-8000}:8000"
+      - "${IMLE_VLA_GRPC_HOST_PORT:-50051}:${IMLE_VLA_GRPC_PORT:-50051}"
+      - "${IMLE_VLA_HTTP_HOST_PORT:-8080}:${IMLE_VLA_HTTP_PORT:-8080}"
+      - "${IMLE_VLA_WS_HOST_PORT:-8000}:${IMLE_VLA_WS_PORT:-8000}"
     volumes:
       - ${IMLE_VLA_CHECKPOINT_DIR:-./checkpoints}:/checkpoints:ro
     # Time for the drain on SIGTERM (readiness 503, in-flight requests finish).
@@ -51,9 +68,9 @@ services:
     image: imle-vla:cuda
     environment: *server-env
     ports:
-      - "${IMLE_VLA_GPU_GRPC_HOST_PORT:-50052}:50051"
-      - "${IMLE_VLA_GPU_HTTP_HOST_PORT:-8081}:8080"
-      - "${IMLE_VLA_GPU_WS_HOST_PORT:-8001}:8000"
+      - "${IMLE_VLA_GPU_GRPC_HOST_PORT:-50052}:${IMLE_VLA_GRPC_PORT:-50051}"
+      - "${IMLE_VLA_GPU_HTTP_HOST_PORT:-8081}:${IMLE_VLA_HTTP_PORT:-8080}"
+      - "${IMLE_VLA_GPU_WS_HOST_PORT:-8001}:${IMLE_VLA_WS_PORT:-8000}"
     volumes:
       - ${IMLE_VLA_CHECKPOINT_DIR:-./checkpoints}:/checkpoints:ro
     deploy:

@@ -15,30 +15,54 @@ if [[ $# -gt 0 && $1 != serve ]]; then
 fi
 [[ $# -gt 0 ]] && shift
 
-vars=(IMLE_VLA_CHECKPOINT IMLE_VLA_HOST IMLE_VLA_GRPC_PORT IMLE_VLA_HTTP_PORT IMLE_VLA_WS_PORT
-  IMLE_VLA_MAX_BATCH_SIZE IMLE_VLA_MAX_QUEUE_DELAY_US IMLE_VLA_QUEUE_CAPACITY IMLE_VLA_API_KEY)
+# Every `serve` flag and its variable (deploy/check_env.py checks this list against src/cli.rs
+# and `serve --help`). Switches (no value) are marked `switch`.
+mapping=(
+  "IMLE_VLA_CONFIG --config"
+  "IMLE_VLA_CHECKPOINT --checkpoint"
+  "IMLE_VLA_CIMLE_WEIGHTS --cimle-weights"
+  "IMLE_VLA_ROBOT --robot"
+  "IMLE_VLA_TOKENIZER --tokenizer"
+  "IMLE_VLA_CPU --cpu switch"
+  "IMLE_VLA_PREFIX_GROUP_TOKENS --prefix-group-tokens"
+  "IMLE_VLA_HOST --host"
+  "IMLE_VLA_GRPC_PORT --grpc-port"
+  "IMLE_VLA_HTTP_PORT --http-port"
+  "IMLE_VLA_WS_PORT --ws-port"
+  "IMLE_VLA_MAX_BATCH_SIZE --max-batch-size"
+  "IMLE_VLA_MAX_QUEUE_DELAY_US --max-queue-delay-us"
+  "IMLE_VLA_QUEUE_CAPACITY --queue-capacity"
+  "IMLE_VLA_MODEL_THREADS --model-threads"
+  "IMLE_VLA_MAX_MESSAGE_BYTES --max-message-bytes"
+  "IMLE_VLA_API_KEY --api-key"
+  "IMLE_VLA_API_KEY_FILE --api-key-file"
+  "IMLE_VLA_PROTECT_HEALTH --protect-health switch"
+  "IMLE_VLA_TLS_CERT --tls-cert"
+  "IMLE_VLA_TLS_KEY --tls-key"
+  "IMLE_VLA_DRAIN_DELAY_MS --drain-delay-ms"
+  "IMLE_VLA_SHUTDOWN_GRACE_S --shutdown-grace-s"
+  "IMLE_VLA_LOG_FORMAT --log-format"
+)
 # An empty variable means "not configured": unset it, since clap would take "" as the value.
-for var in "${vars[@]}"; do
+for entry in "${mapping[@]}"; do
+  var=${entry%% *}
   [[ -n ${!var:-} ]] || unset "$var"
 done
 
 help="$("$bin" serve --help 2>/dev/null || true)"
 args=(serve)
-flag() {
-  local var=$1 name=$2
-  [[ -n ${!var:-} ]] || return 0
-  [[ $help == *"env: $var"* ]] && return 0
-  args+=("$name" "${!var}")
-}
-flag IMLE_VLA_CHECKPOINT --checkpoint
-flag IMLE_VLA_HOST --host
-flag IMLE_VLA_GRPC_PORT --grpc-port
-flag IMLE_VLA_HTTP_PORT --http-port
-flag IMLE_VLA_WS_PORT --ws-port
-flag IMLE_VLA_MAX_BATCH_SIZE --max-batch-size
-flag IMLE_VLA_MAX_QUEUE_DELAY_US --max-queue-delay-us
-flag IMLE_VLA_QUEUE_CAPACITY --queue-capacity
-flag IMLE_VLA_API_KEY --api-key
+for entry in "${mapping[@]}"; do
+  read -r var name kind <<<"$entry"
+  [[ -n ${!var:-} ]] || continue
+  [[ $help == *"env: $var"* ]] && continue
+  if [[ ${kind:-} == switch ]]; then
+    case "${!var,,}" in
+      1 | true | yes | on) args+=("$name") ;;
+    esac
+  else
+    args+=("$name" "${!var}")
+  fi
+done
 
 # exec: the server becomes PID 1, so SIGTERM reaches it directly and its drain (readiness 503,
 # in-flight work finishes, exit) runs.

@@ -29,7 +29,8 @@ expect_no_line() { if grep -qxF -- "$2" <<<"$1"; then fail "unexpected line '$2'
 
 # 1. A binary that does not read the environment: flags carry the configuration.
 out="$(run IMLE_VLA_GRPC_PORT=6000 IMLE_VLA_API_KEY=s3cret IMLE_VLA_MAX_BATCH_SIZE= \
-  IMLE_VLA_CHECKPOINT=/checkpoints/pi05 bash "$here/docker-entrypoint.sh")"
+  IMLE_VLA_CHECKPOINT=/checkpoints/pi05 IMLE_VLA_ROBOT=libero IMLE_VLA_CPU=true \
+  IMLE_VLA_PROTECT_HEALTH=false bash "$here/docker-entrypoint.sh")"
 expect_line "$out" "arg:serve"
 expect_line "$out" "arg:--grpc-port"
 expect_line "$out" "arg:6000"
@@ -37,9 +38,14 @@ expect_line "$out" "arg:--api-key"
 expect_line "$out" "arg:s3cret"
 expect_line "$out" "arg:--checkpoint"
 expect_line "$out" "arg:/checkpoints/pi05"
+expect_line "$out" "arg:--robot"
+expect_line "$out" "arg:libero"
+expect_line "$out" "arg:--cpu" # a switch: no value follows
+expect_no_line "$out" "arg:true"
+expect_no_line "$out" "arg:--protect-health" # false: switch off
 expect_no_line "$out" "arg:--max-batch-size"
 expect_no_line "$out" "env:IMLE_VLA_MAX_BATCH_SIZE="
-[[ "$(grep -c '^arg:' <<<"$out")" == 7 ]] || fail "expected exactly 7 arguments" "$out"
+[[ "$(grep -c '^arg:' <<<"$out")" == 10 ]] || fail "expected exactly 10 arguments" "$out"
 
 # 2. A binary whose clap reads the variables (help shows [env: ...]): no flags, so the API key
 #    stays off the command line; the variable itself reaches the binary; empty ones are unset.

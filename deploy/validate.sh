@@ -2,7 +2,8 @@
 # Validates everything under deploy/ with the real tools, without a Docker engine:
 #   docker compose v2 CLI (`config`), hadolint, shellcheck, promtool (config, rules, rule unit
 #   tests, every dashboard query parsed as PromQL), the dashboard's metric names, kustomize
-#   (kubectl's) + kubernetes-validate (strict, offline schemas), the container entrypoint's tests.
+#   (kubectl's) + kubernetes-validate (strict, offline schemas), the container entrypoint's tests,
+#   and that compose, Kubernetes and the entrypoint set every `serve` flag by IMLE_VLA_*.
 # Installs what it needs: a venv at deploy/.venv-validate (PyPI, pinned in
 # requirements-validate.txt) and Debian's `prometheus` package for promtool.
 # Exits non-zero if any check fails; every check runs regardless, and a summary line closes.
@@ -200,6 +201,35 @@ print("k8s: probes, ports, headless Service, HPA metric, GPU request only in the
 PY
 }
 check "k8s probes, services, HPA, GPU variant" k8s_expect
+
+# Every serve flag settable by IMLE_VLA_* in compose, Kubernetes and the entrypoint: the list
+# comes from src/cli.rs and, where the binary is built, from `serve --help` too.
+server_bin="${IMLE_VLA_BIN:-$here/../target/debug/imle-vla}"
+[[ -x $server_bin ]] || server_bin="${CARGO_TARGET_DIR:-$here/../target}/debug/imle-vla"
+env_check() {
+  "${compose[@]}" --profile gpu config --format json >"$tmp/compose-env.json" || return 1
+  local help_args=()
+  if [[ -x $server_bin ]]; then
+    "$server_bin" serve --help >"$tmp/serve-help.txt" || return 1
+    help_args=(--help-text "$tmp/serve-help.txt")
+  else
+    echo "no built binary at $server_bin: checking against src/cli.rs only"
+  fi
+  "$bin/python" check_env.py --cli-rs ../src/cli.rs "${help_args[@]}" \
+    --compose-json "$tmp/compose-env.json" --k8s "$tmp/base.yaml" "$tmp/gpu.yaml" \
+    --entrypoint docker-entrypoint.sh
+}
+check "compose, k8s and entrypoint set every serve flag by IMLE_VLA_*" env_check
+env_check_rejects() {
+  "${compose[@]}" --profile gpu config --format json >"$tmp/compose-env.json" || return 1
+  grep -v IMLE_VLA_TOKENIZER docker-entrypoint.sh >"$tmp/bad-entrypoint.sh"
+  sed '/IMLE_VLA_ROBOT/d' "$tmp/base.yaml" >"$tmp/bad-base.yaml"
+  ! "$bin/python" check_env.py --cli-rs ../src/cli.rs --compose-json "$tmp/compose-env.json" \
+    --k8s "$tmp/base.yaml" --entrypoint "$tmp/bad-entrypoint.sh" &&
+    ! "$bin/python" check_env.py --cli-rs ../src/cli.rs --compose-json "$tmp/compose-env.json" \
+      --k8s "$tmp/bad-base.yaml" --entrypoint docker-entrypoint.sh
+}
+check "a deployment missing a serve variable is rejected" env_check_rejects
 
 # The CUDA build script (not run here: it takes ~10+ minutes; see README).
 check "build-cuda.sh --help" bash build-cuda.sh --help

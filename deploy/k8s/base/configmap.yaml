@@ -1,17 +1,35 @@
-# Server configuration by environment (the IMLE_VLA_* variables map to `imle-vla serve` flags).
-# Unset keys keep the server's defaults. The API key belongs in the Secret `imle-vla-api-key`
-# (key `api-key`), e.g. `kubectl create secret generic imle-vla-api-key --from-literal=api-key=...`.
+# Server configuration by environment: every `imle-vla serve` flag has its IMLE_VLA_* key here
+# (deploy/check_env.py checks the list against src/cli.rs and `serve --help`). An empty value
+# means "not configured": the entrypoint drops it and the server's default applies. The API key
+# belongs in the Secret `imle-vla-api-key` (key `api-key`, see deployment.yaml), e.g.
+# `kubectl create secret generic imle-vla-api-key --from-literal=api-key=...`.
 apiVersion: v1
 kind: ConfigMap
 metadata:
   name: imle-vla-config
 data:
   IMLE_VLA_CHECKPOINT: /models/default
+  IMLE_VLA_CONFIG: ""                # TOML file with any serve option (mount it)
+  IMLE_VLA_CIMLE_WEIGHTS: ""         # separate safetensors file for the cIMLE head
+  IMLE_VLA_ROBOT: ""                 # droid | libero | generic (overrides the checkpoint's)
+  IMLE_VLA_TOKENIZER: ""             # tokenizer.json (LeRobot/openpi folders ship none)
+  IMLE_VLA_CPU: ""                   # "true": run on the CPU even in the CUDA image
+  IMLE_VLA_PREFIX_GROUP_TOKENS: ""
   IMLE_VLA_HOST: 0.0.0.0
+  # The container ports below are also named in deployment.yaml (ports, probes): change together.
   IMLE_VLA_GRPC_PORT: "50051"
   IMLE_VLA_HTTP_PORT: "8080"
   IMLE_VLA_WS_PORT: "8000"
   IMLE_VLA_MAX_BATCH_SIZE: "8"
   IMLE_VLA_MAX_QUEUE_DELAY_US: "2000"
   IMLE_VLA_QUEUE_CAPACITY: "64"
+  IMLE_VLA_MODEL_THREADS: ""
+  IMLE_VLA_MAX_MESSAGE_BYTES: ""
+  IMLE_VLA_API_KEY_FILE: ""          # or the Secret below (IMLE_VLA_API_KEY); not both
+  IMLE_VLA_PROTECT_HEALTH: ""        # "true": the key also guards the probes' endpoints
+  IMLE_VLA_TLS_CERT: ""
+  IMLE_VLA_TLS_KEY: ""
+  IMLE_VLA_DRAIN_DELAY_MS: ""
+  IMLE_VLA_SHUTDOWN_GRACE_S: ""
+  IMLE_VLA_LOG_FORMAT: ""            # text | json
   RUST_LOG: info
