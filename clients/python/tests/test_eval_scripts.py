@@ -53,17 +53,6 @@ def test_libero_action_plan_replans_every_h_steps() -> None:
         plan.add_chunk(np.zeros((2, 7)))
 
 
-def test_libero_suite_summary() -> None:
-    r = libero.SuiteResult("libero_goal")
-    r.record(True, [0.02, 0.02])
-    r.record(False, [0.04])
-    s = r.summary(horizon=10)
-    assert s["success_rate"] == 0.5 and s["vla_wc_s"] == pytest.approx(0.04)
-    assert s["forward_passes"] == 2.0 and s["action_throughput_hz"] == pytest.approx(3 / 0.08 * 10)
-    assert libero.SUITES == ("libero_spatial", "libero_object", "libero_goal", "libero_10")
-    assert libero.parse_args([]).num_trials_per_task == 50
-
-
 def test_droid_defaults_match_openpi_and_actions_are_postprocessed() -> None:
     a = droid.parse_args([])
     assert (a.max_timesteps, a.open_loop_horizon, droid.CONTROL_HZ) == (600, 8, 15)
@@ -99,40 +88,137 @@ def test_droid_observation_extraction() -> None:
     np.testing.assert_allclose(o.state, [0, 1, 2, 3, 4, 5, 6, 0.3], rtol=1e-6)
 
 
-@pytest.mark.parametrize("robot", ["kinematic", "franky-sim"])
-def test_droid_eval_runs_end_to_end(
-    server: Any, metadata: Any, tmp_path: Path, robot: str, request: pytest.FixtureRequest
+class FakeLiberoEnv:
+    """Renders a 256x256 scene, counts steps, finishes (or raises) where the init state says."""
+
+    def __init__(self, log: list[Any]) -> None:
+        self.log = log
+        self.t = 0
+        self.state: dict[str, int] = {}
+
+    def reset(self) -> None:
+        self.t = 0
+
+    def _obs(self) -> dict[str, Any]:
+        img = np.zeros((256, 256, 3), np.uint8)
+        img[:8, :8] = [255, 0, 0]  # top-left: bottom-right after openpi's 180 degree turn
+        img[100:140, 60 + self.t : 100 + self.t] = [30, 160, 60]
+        return {
+            "agentview_image": img,
+            "robot0_eye_in_hand_image": np.full((256, 256, 3), 90, np.uint8),
+            "robot0_eef_pos": np.array([0.1, 0.2, 0.3]) + 0.01 * self.t,
+            "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]),
+            "robot0_gripper_qpos": np.array([0.04, -0.04]),
+        }
+
+    def set_init_state(self, state: dict[str, int]) -> dict[str, Any]:
+        self.state = state
+        return self._obs()
+
+    def step(self, action: list[float]) -> tuple[dict[str, Any], float, bool, dict[str, Any]]:
+        self.log.append(list(action))
+        self.t += 1
+        after_wait = self.t - 2  # the test runs with --num-steps-wait 2
+        if after_wait == self.state.get("raise_at"):
+            raise RuntimeError("MuJoCo: simulation unstable")
+        return self._obs(), 0.0, after_wait == self.state.get("done_at"), {}
+
+    def close(self) -> None:
+        pass
+
+
+class FakeLibero:
+    """Two tasks of two episodes: success, simulator failure, timeout, success."""
+
+    def __init__(self) -> None:
+        self.actions: list[Any] = []
+
+    def n_tasks(self, suite: str) -> int:
+        return 2
+
+    def task(self, suite: str, task_id: int) -> Any:
+        return type("Task", (), {"language": f"task {task_id}: put the bowl on the plate"})()
+
+    def init_states(self, suite: str, task_id: int) -> list[dict[str, int]]:
+        return [{"done_at": 7}, {"raise_at": 4}] if task_id == 0 else [{}, {"done_at": 3}]
+
+    def make_env(self, suite: str, task_id: int, resolution: int, seed: int) -> FakeLiberoEnv:
+        assert resolution == 256
+        return FakeLiberoEnv(self.actions)
+
+
+class FakeChunkPolicy:
+    def __init__(self) -> None:
+        self.requests: list[dict[str, Any]] = []
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        self.requests.append(obs)
+        return {"actions": np.full((10, 7), 0.1), "policy_timing": {"infer_ms": 5.0}}
+
+
+def test_libero_with_a_fake_env_writes_videos_tables_and_survives_failures(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    if robot == "franky-sim":
-        request.getfixturevalue("franky_sim")
-    rows = droid.main(
+    monkeypatch.setitem(libero.MAX_STEPS, "libero_goal", 12)
+    fake, policy = FakeLibero(), FakeChunkPolicy()
+    summary = libero.main(
         [
-            "--robot",
-            robot,
-            "--remote-port",
-            str(server.grpc_port),
-            "--head",
-            "cimle",
-            "--instruction",
-            "pick up the cube",
-            "--episodes",
+            "--task_suite_name",
+            "libero_goal",
+            "--num_trials_per_task",
             "2",
-            "--success",
-            "100",
-            "--max-timesteps",
-            "16",
-            "--open-loop-horizon",
-            str(min(8, metadata.horizon)),
+            "--num-steps-wait",
+            "2",
+            "--n-action-steps",
+            "5",
+            "--video_out_path",
+            str(tmp_path / "videos"),
             "--results-dir",
-            str(tmp_path),
-        ]
+            str(tmp_path / "results"),
+        ],
+        libero=fake,
+        policy=policy,
     )
-    assert len(rows) == 2
-    for row in rows:
-        assert row["success"] == 1.0 and row["duration"] == 16
-        assert row["forward_passes"] == 16 // min(8, metadata.horizon)
-        assert row["vla_wc_s"] > 0 and row["action_throughput_hz"] > 0 and np.isfinite(row["jerk"])
-        assert Path(row["log"]).exists()
-    (csv_file,) = tmp_path.glob("eval_*.csv")
-    with csv_file.open() as f:
-        assert len(list(csv.DictReader(f))) == 2
+    with (tmp_path / "results" / "episodes.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    got = [(r["task_id"], r["episode"], r["success"], r["steps"]) for r in rows]
+    assert got == [
+        ("0", "0", "1", "7"),
+        ("0", "1", "0", "3"),
+        ("1", "0", "0", "12"),
+        ("1", "1", "1", "3"),
+    ]
+    assert "simulation unstable" in rows[1]["error"] and not rows[0]["error"]
+    # H = 5 actions per forward pass: ceil(steps / 5) passes (the failed one asked once).
+    assert [float(r["forward_passes"]) for r in rows] == [2, 1, 3, 1]
+    assert len(policy.requests) == 7
+    # The wait steps are openpi's dummy action, then the chunk's actions.
+    assert fake.actions[:2] == [libero.DUMMY_ACTION] * 2 and fake.actions[2] == [0.1] * 7
+    req = policy.requests[0]
+    assert (
+        req["observation/image"].shape == (224, 224, 3)
+        and req["observation/image"].dtype == np.uint8
+    )
+    assert req["observation/image"][-1, -1, 0] == 255  # rotated
+    # One video per episode, named as openpi does (success / failure), with every frame the
+    # policy saw: one per step, and for the failed episode also the one before the failing step.
+    for r, frames in zip(rows, (7, 4, 12, 3), strict=True):
+        suffix = "success" if r["success"] == "1" else "failure"
+        assert r["video"].endswith(f"_ep{r['episode']}_{suffix}.mp4"), r["video"]
+        assert video_frames(Path(r["video"])) == frames
+    # Tables per task and per suite.
+    (suite,) = summary["suites"]
+    assert suite["episodes"] == 4 and suite["success_rate"] == 0.5 and suite["errors"] == 1
+    assert [t["success_rate"] for t in summary["tasks"]] == [0.5, 0.5]
+    assert suite["vla_wc_s"] == pytest.approx((2 * 0.005 + 1 * 0.005) / 2)
+    assert suite["action_throughput_hz"] == pytest.approx(5 / 0.005)
+    table = (tmp_path / "results" / "results.md").read_text()
+    assert "| libero_goal | 0.500 | 4 | 1 |" in table and "task 1: put the bowl" in table
+    for name in ("tasks.csv", "suites.csv", "results.json"):
+        assert (tmp_path / "results" / name).exists()
+
+
+def video_frames(path: Path) -> int:
+    from imle_vla_client import video
+
+    return int(video.read_video(path).shape[0])

@@ -6,15 +6,25 @@ from imle_vla_client.franka.bridge import (
     Chunk,
     ChunkPolicy,
     FrankaBridge,
+    OpenpiChunkPolicy,
     SessionPolicy,
 )
-from imle_vla_client.franka.cameras import Camera, OpenCVCamera, RealSenseCamera, SyntheticCamera
+from imle_vla_client.franka.cameras import (
+    Camera,
+    CameraUnavailable,
+    OpenCVCamera,
+    RealSenseCamera,
+    SyntheticCamera,
+    ZedCamera,
+    open_camera,
+)
 from imle_vla_client.franka.episode_log import EpisodeLog, plot_episode
 from imle_vla_client.franka.safety import SafetyLimits, UnsafeCommand
 
 __all__ = [
     "BridgeConfig",
     "Camera",
+    "CameraUnavailable",
     "Chunk",
     "ChunkPolicy",
     "EpisodeLog",
@@ -22,12 +32,15 @@ __all__ = [
     "FrankyRobot",
     "KinematicRobot",
     "OpenCVCamera",
+    "OpenpiChunkPolicy",
     "RealSenseCamera",
     "RobotBackend",
     "SafetyLimits",
     "SessionPolicy",
     "SyntheticCamera",
     "UnsafeCommand",
+    "ZedCamera",
     "make_backend",
+    "open_camera",
     "plot_episode",
 ]

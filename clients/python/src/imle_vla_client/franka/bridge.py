@@ -76,6 +76,35 @@ class SessionPolicy:
         self._session.close()
 
 
+class OpenpiChunkPolicy:
+    """A `ChunkPolicy` over any openpi-style policy (`infer(obs) -> {"actions", ...}`).
+
+    Works with `ImleVlaPolicy` (gRPC), `WebsocketClientPolicy` (ours or openpi_client's): the
+    forward-pass time is the response's `policy_timing.infer_ms` (the model alone, as openpi's
+    server reports it), the round trip is measured here.
+    """
+
+    def __init__(self, policy: Any) -> None:
+        self.policy = policy
+
+    def __call__(self, obs: Mapping[str, Any]) -> Chunk:
+        t0 = time.perf_counter()
+        out = self.policy.infer(dict(obs))
+        roundtrip = time.perf_counter() - t0
+        timing = out.get("policy_timing") or out.get("server_timing") or {}
+        return Chunk(
+            actions=np.asarray(out["actions"], dtype=np.float64),
+            forward_s=float(timing.get("infer_ms", 0.0)) / 1000.0,
+            roundtrip_s=roundtrip,
+            batch_size=int(out.get("batch_size", 1)),
+        )
+
+    def close(self) -> None:
+        close = getattr(self.policy, "close", None)
+        if close is not None:
+            close()
+
+
 @dataclass
 class BridgeConfig:
     control_hz: float = 15.0
@@ -104,8 +133,11 @@ class FrankaBridge:
         head: str = "",
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
+        frame_sink: Callable[[npt.NDArray[np.uint8]], None] | None = None,
     ) -> None:
         self.policy = policy
+        # Called with the exterior camera's frame at every executed step (rollout video).
+        self.frame_sink = frame_sink
         self.robot = robot
         self.cameras = dict(cameras)
         self.config = config or BridgeConfig()
@@ -146,6 +178,8 @@ class FrankaBridge:
     def _execute(self, action: Vec, log: EpisodeLog, *, come_to_rest: bool) -> None:
         dt = 1.0 / self.config.control_hz
         dq, closed = self.prepare_action(action)
+        if self.frame_sink is not None:
+            self.frame_sink(self.cameras["exterior"].read())
         log.timestamps.append(self._clock())
         log.joint_positions.append(self.robot.joint_positions())
         log.commanded_positions.append(self._q_cmd.copy())

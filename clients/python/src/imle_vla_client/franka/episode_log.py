@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -10,6 +11,18 @@ import numpy as np
 import numpy.typing as npt
 
 from imle_vla_client import metrics
+
+MISSING_MATPLOTLIB = (
+    "matplotlib is not installed, so no episode plots are drawn "
+    "(pip install 'imle-vla-client[plots]'); logs and metrics are written as usual"
+)
+_warned: set[str] = set()
+
+
+def warn_once(message: str) -> None:
+    if message not in _warned:
+        _warned.add(message)
+        print(f"note: {message}", file=sys.stderr)
 
 
 @dataclass
@@ -84,7 +97,12 @@ class EpisodeLog:
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez(path, **self.arrays())
         if plot:
-            plot_episode(self, path.with_suffix(".png"))
+            try:
+                import matplotlib  # noqa: F401
+            except ImportError:
+                warn_once(MISSING_MATPLOTLIB)
+            else:
+                plot_episode(self, path.with_suffix(".png"))
         return path
 
 
