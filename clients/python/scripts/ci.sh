@@ -1,8 +1,11 @@
 #!/usr/bin/env bash
-# CI for clients/python: venv, pinned deps, package install, stub freshness, lint, types, pytest.
+# CI for clients/python: venv, pinned deps, package install, stub freshness, lint, types, pytest,
+# then every runnable command of clients/python/README.md, as written, in a fresh venv.
 #   clients/python/scripts/ci.sh [VENV]      (default VENV: <repo>/.venv-py; franky-sim: VENV-sim)
-# Server-backed tests use $IMLE_VLA_BIN (default <repo>/target/debug/imle-vla) and skip when it
-# is missing; franky-sim tests skip when franky-sim cannot be installed.
+# Server-backed tests use $IMLE_VLA_BIN (default <repo>/target/debug/imle-vla). Under CI (CI set,
+# as .ci/run has it) nothing skips: a missing server binary or franky-sim fails the run. The
+# README's commands use target/debug/imle-vla (cargo's default target dir) and ports 50051, 8080,
+# 8000, 1337, 1338; README_CI=0 leaves them out (local iteration only).
 set -euo pipefail
 PKG="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 REPO="$(cd "$PKG/../.." && pwd)"
@@ -22,7 +25,9 @@ if [ ! -x "$SIM_VENV/bin/franky-sim" ]; then
   if "$PYTHON" -m venv "$SIM_VENV" && "$SIM_VENV/bin/pip" install -q -r "$PKG/requirements-sim.txt"; then
     echo "franky-sim installed in $SIM_VENV"
   else
-    echo "warning: franky-sim could not be installed; its tests will skip" >&2
+    echo "error: franky-sim could not be installed (requirements-sim.txt)" >&2
+    [ -n "${CI:-}" ] && exit 1
+    echo "warning: its tests will skip (not under CI)" >&2
   fi
 fi
 if [ -x "$SIM_VENV/bin/franky-sim" ]; then
@@ -41,4 +46,9 @@ rc=$?
 set -e
 # Exit code 5 means no tests were collected; that is not a failure of this package.
 if [ "$rc" -eq 5 ]; then rc=0; fi
-exit "$rc"
+if [ "$rc" -ne 0 ]; then exit "$rc"; fi
+
+if [ "${README_CI:-1}" != 0 ]; then
+  echo "README commands (fresh venv $REPO/.venv-client):"
+  "$PYTHON" "$PKG/scripts/readme_ci.py"
+fi

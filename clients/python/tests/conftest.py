@@ -1,9 +1,10 @@
 """Fixtures that start the real server binary and franky-sim on loopback.
 
 The server binary is `$IMLE_VLA_BIN`, else `$CARGO_TARGET_DIR/debug/imle-vla`, else
-`target/debug/imle-vla` at the repository root; tests that need it skip (with that reason) only
-when it does not exist. franky-sim is `$FRANKY_SIM_BIN` or
-`franky-sim` on PATH; it listens on the fixed ports 1337/1338.
+`target/debug/imle-vla` at the repository root; tests that need it skip (with that reason) when
+it does not exist, except under CI (`CI` set), where a missing binary fails them. franky-sim is
+`$FRANKY_SIM_BIN` or `franky-sim` on PATH (the same rule); it listens on the fixed ports
+1337/1338.
 """
 
 from __future__ import annotations
@@ -24,6 +25,13 @@ import numpy as np
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
+
+
+def skip_or_fail(reason: str) -> None:
+    """Skip locally; under CI a missing prerequisite is a failure, never a silent skip."""
+    if os.environ.get("CI"):
+        pytest.fail(f"{reason} (CI is set: prerequisites must be installed)")
+    pytest.skip(reason)
 
 
 def free_port() -> int:
@@ -120,7 +128,7 @@ def stop_server(server: Server) -> None:
 def demo_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     binary = server_binary()
     if not binary.exists():
-        pytest.skip(f"server binary {binary} not built (set IMLE_VLA_BIN or cargo build)")
+        skip_or_fail(f"server binary {binary} not built (set IMLE_VLA_BIN or cargo build)")
     out = tmp_path_factory.mktemp("demo") / "checkpoint"
     r = subprocess.run(
         [str(binary), "init-demo", str(out)], capture_output=True, text=True, timeout=600
@@ -195,12 +203,16 @@ def _port_taken(port: int) -> bool:
 
 @pytest.fixture(scope="session")
 def franky_sim(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    pytest.importorskip("franky", reason="franky-control is not installed")
+    try:
+        import franky  # noqa: F401
+    except ImportError:
+        skip_or_fail("franky-control is not installed")
     exe = os.environ.get("FRANKY_SIM_BIN") or shutil.which("franky-sim")
     if not exe:
-        pytest.skip("franky-sim not found (set FRANKY_SIM_BIN or put franky-sim on PATH)")
+        skip_or_fail("franky-sim not found (set FRANKY_SIM_BIN or put franky-sim on PATH)")
+        raise AssertionError  # unreachable: skip_or_fail raises
     if _port_taken(1337) or _port_taken(1338):
-        pytest.skip("ports 1337/1338 are taken (another franky-sim or robot server is running)")
+        skip_or_fail("ports 1337/1338 are taken (another franky-sim or robot server is running)")
     log_path = tmp_path_factory.mktemp("franky") / "franky-sim.log"
     proc = subprocess.Popen(
         [exe, "-s", "mujoco", "--hostname", "127.0.0.1"],

@@ -7,11 +7,11 @@ from typing import Any
 import numpy as np
 import pytest
 
+# openpi-client is in requirements-test.txt: a missing one fails here rather than skipping.
+from openpi_client import action_chunk_broker, base_policy, websocket_client_policy
+
 from conftest import Server, make_observation
 from imle_vla_client import ImleVlaPolicy
-
-openpi_client = pytest.importorskip("openpi_client", reason="openpi-client is not installed")
-from openpi_client import action_chunk_broker, base_policy, websocket_client_policy  # noqa: E402
 
 
 @pytest.mark.parametrize("head", ["cimle", "flow"])

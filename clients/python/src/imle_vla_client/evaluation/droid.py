@@ -336,11 +336,11 @@ def rollout_bridge(
     log = bridge.run_episode(instruction, args.max_timesteps, log_path)
     steps = len(log.timestamps)
     return {
+        **log.summary(),
         "duration": steps,
         "steps": steps,
         "interrupted": log.interrupted,
         "log": str(log_path),
-        **log.summary(),
     }
 
 
@@ -450,7 +450,8 @@ def write_csv(path: pathlib.Path, rows: list[dict[str, Any]]) -> None:
         writer.writerows(rows)
 
 
-def bandwidth_line(policy: Any, args: argparse.Namespace, forward_passes: int) -> str | None:
+def bandwidth_line(policy: Any, args: argparse.Namespace) -> str | None:
+    """Camera bytes sent so far in this run (and, for gRPC, what raw frames would have cost)."""
     traffic = getattr(policy, "traffic", None)
     if traffic is not None and traffic.images:
         rate = CONTROL_HZ / args.open_loop_horizon  # requests per second while running
@@ -460,10 +461,7 @@ def bandwidth_line(policy: Any, args: argparse.Namespace, forward_passes: int) -
         return f"bandwidth ({label}): {traffic.summary(rate)}"
     sent = getattr(policy, "sent_bytes", None)
     if sent:
-        return (
-            f"bandwidth (websocket, raw arrays): sent {sent / 1e6:.2f} MB "
-            f"in {forward_passes} requests"
-        )
+        return f"bandwidth (websocket, raw arrays): {sent / 1e6:.2f} MB sent so far"
     return None
 
 
@@ -524,7 +522,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
             write_csv(csv_path, rows)  # after every rollout: a crash later loses nothing
             shown = ("episode", "success", "steps", "forward_passes", "vla_wc_s", "jerk")
             print({k: row[k] for k in shown if k in row})
-            line = bandwidth_line(policy, args, int(row.get("forward_passes", 0)))
+            line = bandwidth_line(policy, args)
             if line:
                 print(line)
             episode += 1
@@ -549,5 +547,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     return rows
 
 
-if __name__ == "__main__":  # pragma: no cover
+def cli() -> None:
+    """The console script: run, and exit 0 (`main`'s return value is for callers)."""
     main()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    cli()

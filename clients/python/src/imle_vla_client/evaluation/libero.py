@@ -475,5 +475,10 @@ def main(
     return summary
 
 
-if __name__ == "__main__":  # pragma: no cover
+def cli() -> None:
+    """The console script: run, and exit 0 (`main`'s return value is for callers)."""
     main()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    cli()
