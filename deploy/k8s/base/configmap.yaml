@@ -11,8 +11,12 @@ data:
   IMLE_VLA_CHECKPOINT: /models/default
   IMLE_VLA_CONFIG: ""                # TOML file with any serve option (mount it)
   IMLE_VLA_CIMLE_WEIGHTS: ""         # separate safetensors file for the cIMLE head
+  IMLE_VLA_CIMLE_OUTPUT: ""          # direct | residual: how that head reads its output
+  IMLE_VLA_EXPERT_ROLE: ""           # flow | cimle: the main expert's role
+  IMLE_VLA_WEIGHTS: ""               # main | ema (a checkpoint holding both)
+  IMLE_VLA_STATE_IN_PROMPT: ""       # true | false (overrides what the format implies)
   IMLE_VLA_ROBOT: ""                 # droid | libero | generic (overrides the checkpoint's)
-  IMLE_VLA_TOKENIZER: ""             # tokenizer.json (LeRobot/openpi folders ship none)
+  IMLE_VLA_TOKENIZER: ""             # tokenizer.json or paligemma_tokenizer.model
   IMLE_VLA_CPU: ""                   # "true": run on the CPU even in the CUDA image
   IMLE_VLA_PREFIX_GROUP_TOKENS: ""
   IMLE_VLA_HOST: 0.0.0.0
