@@ -106,17 +106,19 @@ class GetMetadataRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class HeadInfo(_message.Message):
-    __slots__ = ("name", "default_steps", "max_steps")
+    __slots__ = ("name", "default_steps", "max_steps", "output")
     NAME_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_STEPS_FIELD_NUMBER: _ClassVar[int]
     MAX_STEPS_FIELD_NUMBER: _ClassVar[int]
+    OUTPUT_FIELD_NUMBER: _ClassVar[int]
     name: str
     default_steps: int
     max_steps: int
-    def __init__(self, name: _Optional[str] = ..., default_steps: _Optional[int] = ..., max_steps: _Optional[int] = ...) -> None: ...
+    output: str
+    def __init__(self, name: _Optional[str] = ..., default_steps: _Optional[int] = ..., max_steps: _Optional[int] = ..., output: _Optional[str] = ...) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("model_id", "heads", "default_head", "action_dim", "horizon", "model_action_dim", "model_horizon", "cameras", "required_cameras", "image_height", "image_width", "state_dim", "max_prompt_tokens", "max_flow_steps", "max_message_bytes", "max_batch_size", "robot")
+    __slots__ = ("model_id", "heads", "default_head", "action_dim", "horizon", "model_action_dim", "model_horizon", "cameras", "required_cameras", "image_height", "image_width", "state_dim", "max_prompt_tokens", "max_flow_steps", "max_message_bytes", "max_batch_size", "robot", "checkpoint_format", "weights")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     HEADS_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_HEAD_FIELD_NUMBER: _ClassVar[int]
@@ -134,6 +136,8 @@ class Metadata(_message.Message):
     MAX_MESSAGE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
     ROBOT_FIELD_NUMBER: _ClassVar[int]
+    CHECKPOINT_FORMAT_FIELD_NUMBER: _ClassVar[int]
+    WEIGHTS_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     heads: _containers.RepeatedCompositeFieldContainer[HeadInfo]
     default_head: str
@@ -151,4 +155,6 @@ class Metadata(_message.Message):
     max_message_bytes: int
     max_batch_size: int
     robot: str
-    def __init__(self, model_id: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ..., default_head: _Optional[str] = ..., action_dim: _Optional[int] = ..., horizon: _Optional[int] = ..., model_action_dim: _Optional[int] = ..., model_horizon: _Optional[int] = ..., cameras: _Optional[_Iterable[str]] = ..., required_cameras: _Optional[_Iterable[str]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., max_flow_steps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_batch_size: _Optional[int] = ..., robot: _Optional[str] = ...) -> None: ...
+    checkpoint_format: str
+    weights: str
+    def __init__(self, model_id: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ..., default_head: _Optional[str] = ..., action_dim: _Optional[int] = ..., horizon: _Optional[int] = ..., model_action_dim: _Optional[int] = ..., model_horizon: _Optional[int] = ..., cameras: _Optional[_Iterable[str]] = ..., required_cameras: _Optional[_Iterable[str]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., max_flow_steps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_batch_size: _Optional[int] = ..., robot: _Optional[str] = ..., checkpoint_format: _Optional[str] = ..., weights: _Optional[str] = ...) -> None: ...
