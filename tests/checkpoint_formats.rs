@@ -153,6 +153,21 @@ fn the_authors_lerobot_fork_checkpoint_loads_as_saved_and_matches_their_one_step
     );
     let f = max_abs("flow10", &flow["flow"], &outputs["flow_steps10"]);
     assert!(f < TOL, "flow_steps10 differs by {f}");
+
+    // inspect tells all of it, and what is missing (no tokenizer, no norm stats ship with it).
+    let r = inspect::report(&dir, &EngineOptions::default()).unwrap();
+    for want in [
+        "IMLE-VLA authors' LeRobot fork",
+        "weights: EMA, from model_ema.safetensors",
+        "cimle (output direct",
+        "use_imle: true (imle_k 2)",
+        "robot: libero",
+        "zero-padded to 32",
+        "missing: tokenizer",
+        "not servable yet",
+    ] {
+        assert!(r.contains(want), "`{want}` not in:\n{r}");
+    }
 }
 
 #[test]

@@ -239,11 +239,13 @@ impl TensorTable {
                 Some(LoraPart::B(m)) => {
                     b_of.insert(m, key.clone());
                 }
-                None if canonical.contains("lora_") => return Err(err(format!(
+                None if canonical.contains("lora_") => {
+                    return Err(err(format!(
                     "tensor {key} looks like a LoRA/DoRA part this server cannot merge (it knows \
                          PEFT's `base_layer`, `lora_A.<adapter>`, `lora_B.<adapter>`); merge the \
                          adapters into the weights first (PEFT `merge_and_unload`)"
-                ))),
+                )))
+                }
                 None => {
                     let canonical = canonical
                         .strip_suffix(".base_layer.bias")
