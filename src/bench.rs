@@ -16,8 +16,8 @@ use crate::checkpoint::Checkpoint;
 use crate::engine::demo::random_weights;
 use crate::engine::CheckpointConfig;
 use crate::model::{
-    ActionExpert, ActionHead, CimleHead, CimleOutput, FlowHead, Pi05Backbone, Pi05Config,
-    PrefixInputs,
+    ActionExpert, ActionHead, AttentionKernel, CimleHead, CimleOutput, FlowHead, Pi05Backbone,
+    Pi05Config, PrefixInputs,
 };
 
 pub struct BenchOptions {
@@ -212,35 +212,30 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             m.flow.expert().velocity(&ctx, &noise, &cond)?;
             Ok(())
         })?;
-        // The fused CPU attention against candle's ops, interleaved (the engine uses the fused
-        // one where `fused_attention::applies`).
-        let switch = |on: bool| crate::model::fused_attention::set_enabled(on);
+        // The fused CPU attention against candle's ops, interleaved: the same weights built
+        // with each kernel (the engine builds the fused one, which runs where it applies).
+        let ops_backbone = m.backbone.clone().with_kernel(AttentionKernel::Ops);
+        let ops_expert = m.flow.expert().clone().with_kernel(AttentionKernel::Ops);
         let ((fu_bb, _), (ops_bb, _)) = time_pair(
             opts,
             || {
-                switch(true);
                 m.backbone.prefix(&inp, false)?;
                 Ok(())
             },
             || {
-                switch(false);
-                let r = m.backbone.prefix(&inp, false).map(|_| ());
-                switch(true);
-                Ok(r?)
+                ops_backbone.prefix(&inp, false)?;
+                Ok(())
             },
         )?;
         let ((fu_st, _), (ops_st, _)) = time_pair(
             opts,
             || {
-                switch(true);
                 m.flow.expert().velocity(&ctx, &noise, &cond)?;
                 Ok(())
             },
             || {
-                switch(false);
-                let r = m.flow.expert().velocity(&ctx, &noise, &cond).map(|_| ());
-                switch(true);
-                Ok(r?)
+                ops_expert.velocity(&ctx, &noise, &cond)?;
+                Ok(())
             },
         )?;
         for (what, fused, ops) in [("backbone", fu_bb, ops_bb), ("expert_step", fu_st, ops_st)] {

@@ -3,7 +3,7 @@
 
 use candle_core::{DType, Device, Result, Tensor, D};
 
-use super::fused_attention::{self, KeySet};
+use super::cpu::fused_attention::{self, KeySet};
 
 /// Logit offset of masked keys, the value the reference implementations add (a finite number, so
 /// a fully masked row softmaxes to uniform instead of NaN, exactly as theirs does).
@@ -136,7 +136,7 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: Bias, scale: f64) -> 
             .broadcast_add(m)?
             .reshape((b, hkv, n_rep * t, s))?,
     };
-    let probs = super::kernels::softmax_last_dim(&logits)?.to_dtype(v.dtype())?;
+    let probs = super::cpu::kernels::softmax_last_dim(&logits)?.to_dtype(v.dtype())?;
     let out = probs.matmul(v)?; // [B, Hkv, n_rep*T, hd]
     out.reshape((b, hq, t, hd))?
         .transpose(1, 2)?
@@ -236,72 +236,89 @@ impl PrefixCache {
     }
 }
 
-/// Attention of the prefix over itself: each row's queries over that row's first `valid_len[row]`
-/// keys (the packed valid prefix; `key_bias` masks the rest). On the CPU in f32 at inference this
-/// runs as one fused pass (`fused_attention`), otherwise as `attention` with the key bias.
-/// Returns `[B, T, Hq*hd]`.
-pub fn prefix_attention(
-    q: &Tensor,
-    k: &Tensor,
-    v: &Tensor,
-    key_bias: &Tensor,
-    valid_len: &[usize],
-    scale: f64,
-) -> Result<Tensor> {
-    let own = [KeySet {
-        k,
-        v,
-        valid: Some(valid_len),
-        rows_per_key_row: 1,
-    }];
-    if fused_attention::applies(q, &own) {
-        return fused_attention::attention(q, &own, scale);
-    }
-    attention(q, k, v, Bias::Keys(key_bias), scale)
+/// Which attention implementation a model runs, chosen when it is built (as candle-transformers'
+/// Gemma takes `use_flash_attn`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum AttentionKernel {
+    /// The fused CPU kernel ([`fused_attention`]) wherever it applies (CPU, f32, head dims up to
+    /// 64, no gradient tracking), candle's ops elsewhere.
+    #[default]
+    Fused,
+    /// Always candle's ops (what `imle-vla bench` compares the fused kernel against).
+    Ops,
 }
 
-/// Attention of suffix queries over the cached prefix (layer `layer` of `cache`) plus their own
-/// suffix keys, as one softmax over the concatenation (so it equals attention over
-/// `[prefix, suffix]` exactly).
-///
-/// `q`: `[R, Hq, Ts, hd]`; `k_s`, `v_s`: `[R, Hkv, Ts, hd]`; the cache holds `Bo` observations and
-/// suffix rows `o*rows_per_obs .. (o+1)*rows_per_obs` belong to observation `o`. On the CPU in f32
-/// at inference this runs as one fused pass (`fused_attention`, which reads each observation's
-/// `valid_len` keys); otherwise, and whenever gradients are tracked, as candle ops
-/// (`attention_with_prefix_ops`). Returns `[R, Ts, Hq*hd]`.
-pub fn attention_with_prefix(
-    q: &Tensor,
-    k_s: &Tensor,
-    v_s: &Tensor,
-    cache: &PrefixCache,
-    layer: usize,
-    rows_per_obs: usize,
-    scale: f64,
-) -> Result<Tensor> {
-    let kv = cache.layers.get(layer).ok_or_else(|| {
-        candle_core::Error::Msg(format!(
-            "prefix cache has {} layers, no layer {layer}",
-            cache.layers.len()
-        ))
-    })?;
-    let sets = [
-        KeySet {
-            k: &kv.k,
-            v: &kv.v,
-            valid: Some(&cache.valid_len),
-            rows_per_key_row: rows_per_obs,
-        },
-        KeySet {
-            k: k_s,
-            v: v_s,
-            valid: None,
+impl AttentionKernel {
+    /// Attention of the prefix over itself: each row's queries over that row's first `valid_len[row]`
+    /// keys (the packed valid prefix; `key_bias` masks the rest). On the CPU in f32 at inference this
+    /// runs as one fused pass (`fused_attention`), otherwise as `attention` with the key bias.
+    /// Returns `[B, T, Hq*hd]`.
+    pub fn prefix_attention(
+        self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        key_bias: &Tensor,
+        valid_len: &[usize],
+        scale: f64,
+    ) -> Result<Tensor> {
+        let own = [KeySet {
+            k,
+            v,
+            valid: Some(valid_len),
             rows_per_key_row: 1,
-        },
-    ];
-    if fused_attention::applies(q, &sets) {
-        return fused_attention::attention(q, &sets, scale);
+        }];
+        if self == AttentionKernel::Fused && fused_attention::applies(q, &own) {
+            return fused_attention::attention(q, &own, scale);
+        }
+        attention(q, k, v, Bias::Keys(key_bias), scale)
     }
-    attention_with_prefix_ops(q, k_s, v_s, kv, &cache.key_bias, rows_per_obs, scale)
+
+    /// Attention of suffix queries over the cached prefix (layer `layer` of `cache`) plus their own
+    /// suffix keys, as one softmax over the concatenation (so it equals attention over
+    /// `[prefix, suffix]` exactly).
+    ///
+    /// `q`: `[R, Hq, Ts, hd]`; `k_s`, `v_s`: `[R, Hkv, Ts, hd]`; the cache holds `Bo` observations and
+    /// suffix rows `o*rows_per_obs .. (o+1)*rows_per_obs` belong to observation `o`. On the CPU in f32
+    /// at inference this runs as one fused pass (`fused_attention`, which reads each observation's
+    /// `valid_len` keys); otherwise, and whenever gradients are tracked, as candle ops
+    /// (`attention_with_prefix_ops`). Returns `[R, Ts, Hq*hd]`.
+    #[allow(clippy::too_many_arguments)] // the attention's own inputs; a struct would only rename them
+    pub fn attention_with_prefix(
+        self,
+        q: &Tensor,
+        k_s: &Tensor,
+        v_s: &Tensor,
+        cache: &PrefixCache,
+        layer: usize,
+        rows_per_obs: usize,
+        scale: f64,
+    ) -> Result<Tensor> {
+        let kv = cache.layers.get(layer).ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "prefix cache has {} layers, no layer {layer}",
+                cache.layers.len()
+            ))
+        })?;
+        let sets = [
+            KeySet {
+                k: &kv.k,
+                v: &kv.v,
+                valid: Some(&cache.valid_len),
+                rows_per_key_row: rows_per_obs,
+            },
+            KeySet {
+                k: k_s,
+                v: v_s,
+                valid: None,
+                rows_per_key_row: 1,
+            },
+        ];
+        if self == AttentionKernel::Fused && fused_attention::applies(q, &sets) {
+            return fused_attention::attention(q, &sets, scale);
+        }
+        attention_with_prefix_ops(q, k_s, v_s, kv, &cache.key_bias, rows_per_obs, scale)
+    }
 }
 
 /// `attention_with_prefix` as candle ops (any device or dtype, with autograd). The cache's
@@ -345,7 +362,7 @@ pub(crate) fn attention_with_prefix_ops(
             .reshape((r, hkv, nq, p))?
     };
     let ls = (qg.matmul(&k_s.t()?)? * scale)?.to_dtype(DType::F32)?;
-    let probs = super::kernels::softmax_last_dim(&Tensor::cat(&[lp, ls], D::Minus1)?)?
+    let probs = super::cpu::kernels::softmax_last_dim(&Tensor::cat(&[lp, ls], D::Minus1)?)?
         .to_dtype(v_s.dtype())?;
     let pp = probs.narrow(D::Minus1, 0, p)?.contiguous()?;
     let ps = probs.narrow(D::Minus1, p, ts)?.contiguous()?;

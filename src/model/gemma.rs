@@ -21,6 +21,7 @@ pub struct Qkv {
 }
 
 /// A layer's two norms, plain (VLM) or adaptive (action expert).
+#[derive(Clone)]
 pub enum LayerNorms {
     Plain { input: RmsNorm, post: RmsNorm },
     Adaptive { input: AdaRmsNorm, post: AdaRmsNorm },
@@ -33,6 +34,7 @@ pub struct LayerModulation {
     pub post: Modulation,
 }
 
+#[derive(Clone)]
 pub struct GemmaLayer {
     q: Linear,
     k: Linear,

@@ -58,7 +58,7 @@ impl Module for Linear {
     }
 }
 
-pub use super::kernels::rms_normalize;
+pub use super::cpu::kernels::rms_normalize;
 
 /// Gemma's RMSNorm with its learned weight: `normalize(x) * (1 + w)`.
 #[derive(Clone, Debug)]
@@ -161,7 +161,7 @@ impl GatedMlp {
 impl Module for GatedMlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // `gelu_pytorch_tanh(gate) * up` in one pass.
-        let h = super::kernels::gelu_mul(&self.gate.forward(x)?, &self.up.forward(x)?)?;
+        let h = super::cpu::kernels::gelu_mul(&self.gate.forward(x)?, &self.up.forward(x)?)?;
         self.down.forward(&h)
     }
 }

@@ -3,10 +3,9 @@
 
 pub mod attention;
 pub mod config;
-pub mod fused_attention;
+pub mod cpu;
 pub mod gemma;
 pub mod heads;
-pub mod kernels;
 pub mod layers;
 pub mod names;
 pub mod pi05;
@@ -14,6 +13,7 @@ pub mod siglip;
 #[cfg(test)]
 pub(crate) mod test_support;
 
+pub use attention::AttentionKernel;
 pub use config::{GemmaConfig, Pi05Config, SiglipConfig};
 pub use heads::{ActionHead, CimleHead, CimleOutput, FlowHead};
 pub use pi05::{

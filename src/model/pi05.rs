@@ -5,8 +5,7 @@ use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::attention::{
-    attention, attention_with_prefix, prefix_attention, Bias, LayerKv, PrefixCache, RotaryTable,
-    MASKED_LOGIT,
+    attention, AttentionKernel, Bias, LayerKv, PrefixCache, RotaryTable, MASKED_LOGIT,
 };
 use super::config::Pi05Config;
 use super::gemma::{GemmaLayer, LayerModulation};
@@ -35,7 +34,8 @@ pub struct PrefixOutput {
     pub hidden: Option<Tensor>,
 }
 
-/// SigLIP + projector + token embedding + the Gemma VLM.
+/// SigLIP + projector + token embedding + the Gemma VLM. Cloning shares the weights.
+#[derive(Clone)]
 pub struct Pi05Backbone {
     cfg: Pi05Config,
     vision: SiglipVision,
@@ -45,9 +45,16 @@ pub struct Pi05Backbone {
     rope: RotaryTable,
     device: Device,
     dtype: DType,
+    kernel: AttentionKernel,
 }
 
 impl Pi05Backbone {
+    /// The same backbone (shared weights) running `kernel` for its attention.
+    pub fn with_kernel(mut self, kernel: AttentionKernel) -> Self {
+        self.kernel = kernel;
+        self
+    }
+
     /// `vb` at the checkpoint root (names as in openpi's converted checkpoint).
     pub fn new(cfg: &Pi05Config, vb: VarBuilder) -> Result<Self> {
         let pg = vb.pp(names::PALIGEMMA);
@@ -73,6 +80,7 @@ impl Pi05Backbone {
             rope,
             device: vb.device().clone(),
             dtype: vb.dtype(),
+            kernel: AttentionKernel::default(),
         })
     }
 
@@ -174,7 +182,7 @@ impl Pi05Backbone {
             if li == last && !with_output {
                 break;
             }
-            let a = prefix_attention(
+            let a = self.kernel.prefix_attention(
                 &qkv.q,
                 &qkv.k,
                 &qkv.v,
@@ -268,7 +276,9 @@ impl SuffixContext {
     }
 }
 
-/// The Gemma action expert with adaRMS time conditioning and its action projections.
+/// The Gemma action expert with adaRMS time conditioning and its action projections. Cloning
+/// shares the weights.
+#[derive(Clone)]
 pub struct ActionExpert {
     cfg: Pi05Config,
     layers: Vec<GemmaLayer>,
@@ -280,9 +290,16 @@ pub struct ActionExpert {
     rope: RotaryTable,
     device: Device,
     dtype: DType,
+    kernel: AttentionKernel,
 }
 
 impl ActionExpert {
+    /// The same expert (shared weights) running `kernel` for its attention.
+    pub fn with_kernel(mut self, kernel: AttentionKernel) -> Self {
+        self.kernel = kernel;
+        self
+    }
+
     /// `vb` at a root holding `paligemma_with_expert.gemma_expert.*`, `action_in_proj`,
     /// `action_out_proj`, `time_mlp_in`, `time_mlp_out` (the checkpoint or a head file).
     pub fn new(cfg: &Pi05Config, vb: VarBuilder) -> Result<Self> {
@@ -302,6 +319,7 @@ impl ActionExpert {
             rope: RotaryTable::new(e.head_dim, cfg.rope_theta, max_positions(cfg), vb.device())?,
             device: vb.device().clone(),
             dtype: vb.dtype(),
+            kernel: AttentionKernel::default(),
         })
     }
 
@@ -393,7 +411,7 @@ impl ActionExpert {
         for (i, layer) in self.layers.iter().enumerate() {
             let m = &cond.layers[i];
             let qkv = layer.project(&x, Some(m), &ctx.cos, &ctx.sin)?;
-            let a = attention_with_prefix(
+            let a = self.kernel.attention_with_prefix(
                 &qkv.q,
                 &qkv.k,
                 &qkv.v,

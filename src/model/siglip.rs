@@ -5,7 +5,7 @@ use candle_nn::{LayerNorm, LayerNormConfig, VarBuilder};
 
 use super::attention::{attention, split_heads, Bias};
 use super::config::SiglipConfig;
-use super::kernels::gelu;
+use super::cpu::kernels::gelu;
 use super::layers::Linear;
 
 /// LayerNorm that stays differentiable: candle-nn's fused kernel has no backward pass, so when
@@ -28,6 +28,7 @@ fn layer_norm(ln: &LayerNorm, x: &Tensor) -> Result<Tensor> {
     }
 }
 
+#[derive(Clone)]
 struct SiglipLayer {
     ln1: LayerNorm,
     ln2: LayerNorm,
@@ -74,6 +75,7 @@ impl SiglipLayer {
 }
 
 /// SigLIP over `[N, 3, S, S]` images in [-1, 1], then the projector: `[N, patches, vlm_width]`.
+#[derive(Clone)]
 pub struct SiglipVision {
     cfg: SiglipConfig,
     /// The stride = kernel patch convolution as one matrix product over flattened patches.

@@ -11,8 +11,6 @@
 //! does not depend on what else is in the batch or how the work is split. Inference only: nothing
 //! here records a backward pass, so `applies` refuses tensors that track gradients.
 
-use std::sync::atomic::{AtomicBool, Ordering};
-
 use candle_core::{CpuStorage, DType, Layout, Result, Storage, Tensor};
 use rayon::prelude::*;
 
@@ -31,19 +29,8 @@ pub struct KeySet<'a> {
     pub rows_per_key_row: usize,
 }
 
-/// Process-wide switch, on by default; off sends everything down the candle path (so `bench`
-/// can time both side by side).
-static ENABLED: AtomicBool = AtomicBool::new(true);
-
-pub fn set_enabled(on: bool) {
-    ENABLED.store(on, Ordering::Relaxed);
-}
-
 /// Whether `attention` takes these inputs (CPU, f32, small heads, no gradient tracking).
 pub fn applies(q: &Tensor, sets: &[KeySet]) -> bool {
-    if !ENABLED.load(Ordering::Relaxed) {
-        return false;
-    }
     let f32_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32 && !t.track_op();
     f32_cpu(q)
         && q.dims().len() == 4
@@ -339,8 +326,8 @@ fn attend_rows_body<const HD: usize, M: MulAdd>(ctx: &Ctx<'_>, first: usize, out
 mod tests {
     use super::*;
     use crate::model::attention::{
-        attention, attention_with_prefix, attention_with_prefix_ops, prefix_attention, Bias,
-        LayerKv, PrefixCache, MASKED_LOGIT,
+        attention, attention_with_prefix_ops, AttentionKernel, Bias, LayerKv, PrefixCache,
+        MASKED_LOGIT,
     };
     use crate::model::test_support::max_abs;
     use candle_core::{Device, IndexOp, Var};
@@ -400,7 +387,9 @@ mod tests {
         ] {
             let c = case_with(hq, hkv, hd, valid);
             let scale = (hd as f64).powf(-0.5);
-            let fused = attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, 0, 2, scale).unwrap();
+            let fused = AttentionKernel::Fused
+                .attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, 0, 2, scale)
+                .unwrap();
             let (kv, bias) = (&c.cache.layers[0], &c.cache.key_bias);
             let ops = attention_with_prefix_ops(&c.q, &c.k_s, &c.v_s, kv, bias, 2, scale).unwrap();
             // Same sums in another order (gemm blocks the dot products): f32 rounding only.
@@ -419,7 +408,9 @@ mod tests {
             randn(&[3, 1, 9, 16]),
         );
         let bias = key_bias(&valid, 9);
-        let fused = prefix_attention(&q, &k, &v, &bias, &valid, 0.25).unwrap();
+        let fused = AttentionKernel::Fused
+            .prefix_attention(&q, &k, &v, &bias, &valid, 0.25)
+            .unwrap();
         let ops = attention(&q, &k, &v, Bias::Keys(&bias), 0.25).unwrap();
         let d = max_abs(&fused, &ops);
         assert!(d < 1e-5, "differ by {d}");
@@ -428,7 +419,9 @@ mod tests {
     #[test]
     fn a_row_gives_the_same_bits_alone_and_in_a_batch() {
         let c = case(8, 1, 16);
-        let both = attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, 0, 2, 0.25).unwrap();
+        let both = AttentionKernel::Fused
+            .attention_with_prefix(&c.q, &c.k_s, &c.v_s, &c.cache, 0, 2, 0.25)
+            .unwrap();
         // Observation 1 alone, its cache cut to its own valid keys.
         let n = c.cache.valid_len[1];
         let kv = &c.cache.layers[0];
@@ -440,16 +433,17 @@ mod tests {
             key_bias: c.cache.key_bias.i((1..2, .., .., ..n)).unwrap(),
             valid_len: vec![n],
         };
-        let alone = attention_with_prefix(
-            &c.q.i(2..4).unwrap(),
-            &c.k_s.i(2..4).unwrap(),
-            &c.v_s.i(2..4).unwrap(),
-            &alone_cache,
-            0,
-            2,
-            0.25,
-        )
-        .unwrap();
+        let alone = AttentionKernel::Fused
+            .attention_with_prefix(
+                &c.q.i(2..4).unwrap(),
+                &c.k_s.i(2..4).unwrap(),
+                &c.v_s.i(2..4).unwrap(),
+                &alone_cache,
+                0,
+                2,
+                0.25,
+            )
+            .unwrap();
         let a: Vec<f32> = alone.flatten_all().unwrap().to_vec1().unwrap();
         let b: Vec<f32> = both
             .i(2..4)
