@@ -23,8 +23,13 @@ Output: `tests/fixtures/sentencepiece/{name}.model` and `expected.json`:
 "decoded": {j: text}}}}`, where `ids[j]` is `encode(strings[j * k], add_bos=True)` as openpi
 calls it and `decoded` holds `decode(ids[j])` only where it differs from that string.
 
-Usage: `pip install sentencepiece protobuf && python scripts/gen_sentencepiece_fixtures.py`
+Usage: `pip install sentencepiece==0.2.0 protobuf && python scripts/gen_sentencepiece_fixtures.py`
 (`--out DIR` to write elsewhere). Deterministic: the same package version writes the same files.
+
+Why 0.2.0: it is the version openpi locks (its `uv.lock`), so the ids pi0.5 policies were trained
+with. Later releases changed Unigram's scoring of user-defined pieces and its score arithmetic
+(0.2.3 gives other ids for 37 of the `unigram` strings here); BPE, PaliGemma's model type, gives
+the same ids for every string in both.
 """
 
 from __future__ import annotations
@@ -37,8 +42,13 @@ from pathlib import Path
 from typing import Any
 
 import sentencepiece as spm
-from sentencepiece import sentencepiece_model_pb2 as model_pb2  # needs the `protobuf` package
+from sentencepiece import sentencepiece_model_pb2 as _model_pb2  # needs the `protobuf` package
 
+# The generated message classes are made at import time, so type checkers see no attributes.
+model_pb2: Any = _model_pb2
+
+# The sentencepiece release the reference ids come from (see the module docstring).
+REFERENCE_VERSION = "0.2.0"
 SEED = 20240607
 # Extra models are checked on every STRIDE-th string (see `main`).
 STRIDE = 5
@@ -115,8 +125,13 @@ CHAR_POOL = (
 
 
 def corpus(rng: random.Random) -> list[str]:
-    """Training sentences: pi0.5 prompts, plain tasks, and some multilingual text."""
+    """Training sentences: pi0.5 prompts, plain tasks, some multilingual text, and runs of one
+    character (so the models learn pieces like `▁▁` or `..` that can be formed at overlapping
+    places, where the order of BPE's merges decides the result)."""
     lines: list[str] = []
+    for _ in range(400):
+        run = rng.choice([" ", ".", "!", "-", "=", "z", "o"]) * rng.randint(2, 9)
+        lines.append(rng.choice(TASK_WORDS) + run + rng.choice(TASK_WORDS))
     for _ in range(4000):
         task = " ".join(rng.choice(TASK_WORDS) for _ in range(rng.randint(2, 9)))
         bins = " ".join(str(rng.randint(0, 255)) for _ in range(rng.choice([7, 8, 14, 32])))
@@ -174,6 +189,8 @@ def test_strings(rng: random.Random) -> list[str]:
         "\U0010fffd\ue000\ufffd",
         "a" * 300,
         "ab" * 150,
+        "zzz zzzz zzzzz ... .... ..... !!! ---- ===== ooo",
+        "wipe" + " " * 7 + "table" + "." * 7,
         " ".join(["pick up the cube"] * 20),
     ]
     out = list(fixed)
@@ -253,7 +270,7 @@ def train(name: str, workdir: Path, **options: Any) -> bytes:
     del model.trainer_spec.input[:]
     model.trainer_spec.ClearField("model_prefix")
     model.normalizer_spec.ClearField("normalization_rule_tsv")  # compiled into the charsmap
-    return model.SerializeToString()
+    return bytes(model.SerializeToString())
 
 
 def with_unused_pieces(proto: bytes, rng: random.Random) -> bytes:
@@ -269,14 +286,25 @@ def with_unused_pieces(proto: bytes, rng: random.Random) -> bytes:
     for piece in model.pieces:
         if piece.type == normal and len(piece.piece) > 1 and rng.random() < 1 / 3:
             piece.type = model_pb2.ModelProto.SentencePiece.UNUSED
-    return model.SerializeToString()
+    return bytes(model.SerializeToString())
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     root = Path(__file__).resolve().parent.parent
     ap.add_argument("--out", type=Path, default=root / "tests/fixtures/sentencepiece")
+    ap.add_argument(
+        "--any-version",
+        action="store_true",
+        help=f"allow a sentencepiece other than {REFERENCE_VERSION} (the ids may then differ)",
+    )
     args = ap.parse_args()
+    if spm.__version__ != REFERENCE_VERSION and not args.any_version:
+        raise SystemExit(
+            f"sentencepiece {spm.__version__} is installed; the fixtures are made with "
+            f"{REFERENCE_VERSION} (pip install sentencepiece=={REFERENCE_VERSION}), or pass "
+            "--any-version"
+        )
     spm.set_random_generator_seed(SEED)
     rng = random.Random(SEED)
     lines = corpus(rng)

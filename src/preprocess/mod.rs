@@ -10,6 +10,7 @@ pub mod norm_stats;
 pub mod prompt;
 pub mod resample;
 pub mod robot;
+pub mod sentencepiece;
 pub mod tokenizer;
 
 pub use error::PreprocessError;
