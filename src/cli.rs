@@ -78,7 +78,8 @@ pub struct ServeArgs {
     /// Robot preset overriding the checkpoint's (`droid`, `libero`, `generic`).
     #[arg(long, env = "IMLE_VLA_ROBOT")]
     pub robot: Option<String>,
-    /// tokenizer.json to use instead of the checkpoint's (LeRobot/openpi folders ship none).
+    /// Tokenizer to use instead of the checkpoint's (LeRobot/openpi folders ship none): a
+    /// tokenizer.json, or a SentencePiece .model such as openpi's paligemma_tokenizer.model.
     #[arg(long, env = "IMLE_VLA_TOKENIZER")]
     pub tokenizer: Option<PathBuf>,
     /// Run on the CPU even in a CUDA build.

@@ -42,7 +42,7 @@ pub struct EngineOptions {
     pub cimle_weights: Option<PathBuf>,
     /// A robot preset that replaces the one config.json names.
     pub robot: Option<String>,
-    /// A tokenizer.json to use instead of the checkpoint's.
+    /// A tokenizer (tokenizer.json or SentencePiece .model) to use instead of the checkpoint's.
     pub tokenizer: Option<PathBuf>,
     /// Run on the CPU even in a CUDA build.
     pub force_cpu: bool,
@@ -159,7 +159,8 @@ impl Engine {
         if !tok_path.is_file() {
             bail!(
                 "no tokenizer at {}: put PaliGemma's tokenizer.json beside the weights (LeRobot and \
-                 openpi checkpoints do not ship it) or pass --tokenizer",
+                 openpi checkpoints do not ship it) or pass --tokenizer with it or with openpi's \
+                 paligemma_tokenizer.model",
                 tok_path.display()
             );
         }

@@ -1,5 +1,9 @@
 //! Prompt tokenisation the PaliGemma way (BOS first, no EOS, no padding in the output), and a
 //! small deterministic tokenizer for the built-in demo model.
+//!
+//! Two file formats load: a Hugging Face `tokenizer.json`, and a SentencePiece `.model` such as
+//! openpi's `paligemma_tokenizer.model` (read by [`super::sentencepiece`], which encodes exactly as
+//! the `sentencepiece` library does).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -15,13 +19,26 @@ use tokenizers::{AddedToken, DecoderWrapper, Tokenizer};
 
 use super::error::PreprocessError;
 use super::prompt::{clean_task, pi05_prompt_segments, PromptFormat};
+use super::sentencepiece::SentencePiece;
 
 /// The BOS token as PaliGemma's `tokenizer.json` (and the demo tokenizer) spell it.
 pub const BOS_TOKEN: &str = "<bos>";
 
-/// A `tokenizer.json` plus the rules of the pi0.5 prompt.
+/// The formats [`PromptTokenizer::from_file`] reads, for its error messages.
+const ACCEPTED_FORMATS: &str = "a Hugging Face `tokenizer.json`, or a SentencePiece `.model` such \
+     as openpi's `paligemma_tokenizer.model`";
+
+/// What encodes the text.
+enum Backend {
+    /// A Hugging Face tokenizer (`tokenizer.json`, or built in code like the demo one).
+    Hf(Box<Tokenizer>),
+    /// A SentencePiece model read from its `.model` file.
+    SentencePiece(Box<SentencePiece>),
+}
+
+/// A tokenizer plus the rules of the pi0.5 prompt.
 pub struct PromptTokenizer {
-    tokenizer: Tokenizer,
+    backend: Backend,
     bos_id: u32,
     max_len: usize,
     /// Tokens of recently seen segments. A robot sends the same task text with every request
@@ -38,7 +55,12 @@ const CACHED_SEGMENT_BYTES: usize = 1024;
 
 impl std::fmt::Debug for PromptTokenizer {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let format = match self.backend {
+            Backend::Hf(_) => "tokenizer.json",
+            Backend::SentencePiece(_) => "sentencepiece",
+        };
         f.debug_struct("PromptTokenizer")
+            .field("format", &format)
             .field("bos_id", &self.bos_id)
             .field("max_len", &self.max_len)
             .finish_non_exhaustive()
@@ -46,32 +68,103 @@ impl std::fmt::Debug for PromptTokenizer {
 }
 
 impl PromptTokenizer {
-    /// Load a Hugging Face `tokenizer.json`. `max_len` is the model's token budget (200 for pi0.5),
-    /// BOS included.
+    /// Load a tokenizer file: a SentencePiece model if the name ends in `.model` or the bytes are
+    /// not JSON but parse as a SentencePiece `ModelProto`, else a Hugging Face `tokenizer.json`.
+    /// `max_len` is the model's token budget (200 for pi0.5), BOS included.
     pub fn from_file(path: &Path, max_len: usize) -> Result<Self, PreprocessError> {
-        let tokenizer = Tokenizer::from_file(path).map_err(|e| {
-            PreprocessError::new(format!("cannot load tokenizer {}: {e}", path.display()))
+        let named_model = path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("model"));
+        if named_model {
+            // The reader's errors already name the file.
+            let model = SentencePiece::from_file(path).map_err(|e| {
+                PreprocessError::new(format!("{e} (accepted tokenizers: {ACCEPTED_FORMATS})"))
+            })?;
+            return Self::from_sentencepiece(model, max_len)
+                .map_err(|e| PreprocessError::new(format!("tokenizer {}: {e}", path.display())));
+        }
+        let bytes = std::fs::read(path).map_err(|e| {
+            PreprocessError::new(format!("cannot read tokenizer {}: {e}", path.display()))
+        })?;
+        let looks_like_json = bytes
+            .iter()
+            .find(|b| !b.is_ascii_whitespace())
+            .is_some_and(|&b| b == b'{');
+        if !looks_like_json {
+            // A SentencePiece model under another name; anything else gets the JSON parser's
+            // error below, with both formats named.
+            if let Ok(model) = SentencePiece::from_bytes(&bytes) {
+                return Self::from_sentencepiece(model, max_len).map_err(|e| {
+                    PreprocessError::new(format!("tokenizer {}: {e}", path.display()))
+                });
+            }
+        }
+        let tokenizer = Tokenizer::from_bytes(&bytes).map_err(|e| {
+            PreprocessError::new(format!(
+                "cannot load tokenizer {}: neither a tokenizer.json ({e}) nor a SentencePiece \
+                 model (accepted tokenizers: {ACCEPTED_FORMATS})",
+                path.display()
+            ))
         })?;
         Self::from_tokenizer(tokenizer, max_len)
             .map_err(|e| PreprocessError::new(format!("tokenizer {}: {e}", path.display())))
     }
 
-    /// Wrap an already built tokenizer (the demo one, for instance).
-    pub fn from_tokenizer(tokenizer: Tokenizer, max_len: usize) -> Result<Self, PreprocessError> {
+    fn check_max_len(max_len: usize) -> Result<(), PreprocessError> {
         if max_len < 2 {
             return Err(PreprocessError::new(format!(
                 "max prompt length must be at least 2 (BOS and one token), found {max_len}"
             )));
         }
+        Ok(())
+    }
+
+    /// Wrap an already built tokenizer (the demo one, for instance).
+    pub fn from_tokenizer(tokenizer: Tokenizer, max_len: usize) -> Result<Self, PreprocessError> {
+        Self::check_max_len(max_len)?;
         let bos_id = tokenizer.token_to_id(BOS_TOKEN).ok_or_else(|| {
             PreprocessError::new(format!("vocabulary has no `{BOS_TOKEN}` token"))
         })?;
-        Ok(Self {
-            tokenizer,
+        Ok(Self::new(Backend::Hf(Box::new(tokenizer)), bos_id, max_len))
+    }
+
+    /// Wrap a SentencePiece model. BOS is the model's own BOS piece (PaliGemma: `<bos>`, id 2),
+    /// as `encode(text, add_bos=True)` adds it.
+    pub fn from_sentencepiece(
+        model: SentencePiece,
+        max_len: usize,
+    ) -> Result<Self, PreprocessError> {
+        Self::check_max_len(max_len)?;
+        let bos_id = model.bos_id().ok_or_else(|| {
+            PreprocessError::new("the SentencePiece model has no BOS control piece".to_string())
+        })?;
+        Ok(Self::new(
+            Backend::SentencePiece(Box::new(model)),
+            bos_id,
+            max_len,
+        ))
+    }
+
+    fn new(backend: Backend, bos_id: u32, max_len: usize) -> Self {
+        Self {
+            backend,
             bos_id,
             max_len,
             cache: Mutex::new(HashMap::new()),
-        })
+        }
+    }
+
+    /// The tokens of `text` alone (no BOS), straight from the backend.
+    fn encode_uncached(&self, text: &str) -> Result<Vec<u32>, PreprocessError> {
+        match &self.backend {
+            Backend::Hf(t) => t
+                .encode(text, false)
+                .map(|enc| enc.get_ids().to_vec())
+                .map_err(|e| PreprocessError::new(format!("cannot tokenise prompt: {e}"))),
+            Backend::SentencePiece(sp) => sp
+                .encode(text)
+                .map_err(|e| PreprocessError::new(format!("cannot tokenise prompt: {e}"))),
+        }
     }
 
     /// The tokens of one segment (no BOS), from the cache when seen before.
@@ -82,11 +175,7 @@ impl PromptTokenizer {
                 return Ok(ids.clone());
             }
         }
-        let enc = self
-            .tokenizer
-            .encode(segment, false)
-            .map_err(|e| PreprocessError::new(format!("cannot tokenise prompt: {e}")))?;
-        let ids: Arc<[u32]> = enc.get_ids().into();
+        let ids: Arc<[u32]> = self.encode_uncached(segment)?.into();
         if cacheable {
             let mut cache = self.lock_cache();
             if cache.len() >= CACHED_SEGMENTS {
@@ -111,11 +200,26 @@ impl PromptTokenizer {
     }
 
     pub fn vocab_size(&self) -> usize {
-        self.tokenizer.get_vocab_size(true)
+        match &self.backend {
+            Backend::Hf(t) => t.get_vocab_size(true),
+            Backend::SentencePiece(sp) => sp.vocab_size(),
+        }
     }
 
-    pub fn inner(&self) -> &Tokenizer {
-        &self.tokenizer
+    /// The Hugging Face tokenizer, when that is what was loaded.
+    pub fn hf_tokenizer(&self) -> Option<&Tokenizer> {
+        match &self.backend {
+            Backend::Hf(t) => Some(t),
+            Backend::SentencePiece(_) => None,
+        }
+    }
+
+    /// The SentencePiece model, when that is what was loaded.
+    pub fn sentencepiece(&self) -> Option<&SentencePiece> {
+        match &self.backend {
+            Backend::Hf(_) => None,
+            Backend::SentencePiece(sp) => Some(sp),
+        }
     }
 
     /// BOS followed by the tokens of `text`: SentencePiece's `encode(text, add_bos=True)`.
@@ -168,9 +272,14 @@ impl PromptTokenizer {
 
     /// Text of `ids`, special tokens skipped (for logs and tests).
     pub fn decode(&self, ids: &[u32]) -> Result<String, PreprocessError> {
-        self.tokenizer
-            .decode(ids, true)
-            .map_err(|e| PreprocessError::new(format!("cannot decode tokens: {e}")))
+        match &self.backend {
+            Backend::Hf(t) => t
+                .decode(ids, true)
+                .map_err(|e| PreprocessError::new(format!("cannot decode tokens: {e}"))),
+            Backend::SentencePiece(sp) => sp
+                .decode(ids)
+                .map_err(|e| PreprocessError::new(format!("cannot decode tokens: {e}"))),
+        }
     }
 }
 
@@ -357,7 +466,7 @@ mod tests {
     fn uncached(t: &PromptTokenizer, segments: &[&str]) -> Vec<u32> {
         let mut ids = vec![t.bos_id()];
         for s in segments {
-            ids.extend_from_slice(t.inner().encode(*s, false).unwrap().get_ids());
+            ids.extend(t.encode_uncached(s).unwrap());
         }
         ids
     }
@@ -436,7 +545,7 @@ mod tests {
         let segs = pi05_prompt_segments("open_drawer", None, PromptFormat::Openpi);
         let ids = tok.encode_segments(&segs).unwrap();
         let task = tok.encode("open drawer").unwrap();
-        let newline = tok.inner().token_to_id("\n").unwrap();
+        let newline = tok.hf_tokenizer().unwrap().token_to_id("\n").unwrap();
         assert_eq!(ids[..task.len()], task[..]);
         assert_eq!(ids[task.len()..], [newline]);
     }
