@@ -603,7 +603,15 @@ mod tests {
         assert!(e.contains("nope.json"), "{e}");
         let bad = dir.path().join("bad.json");
         std::fs::write(&bad, "{not json").unwrap();
-        assert!(PromptTokenizer::from_file(&bad, 200).is_err());
+        let e = PromptTokenizer::from_file(&bad, 200)
+            .unwrap_err()
+            .to_string();
+        // A broken JSON file is reported as such, with the formats that are accepted.
+        assert!(
+            e.contains("bad.json") && e.contains("neither a tokenizer.json"),
+            "{e}"
+        );
+        assert!(e.contains("paligemma_tokenizer.model"), "{e}");
         assert!(PromptTokenizer::from_tokenizer(build_demo_tokenizer(), 1).is_err());
     }
 }
