@@ -155,6 +155,14 @@ pub enum Algorithm {
     Unigram,
 }
 
+/// The segmentation algorithm with what it needs beyond the piece maps.
+#[derive(Clone, Debug)]
+enum Segmenter {
+    Bpe,
+    /// Every piece of `SentencePiece::normal`, for the lattice.
+    Unigram(Trie),
+}
+
 #[derive(Clone, Debug)]
 struct Piece {
     text: String,
@@ -166,15 +174,13 @@ struct Piece {
 #[derive(Clone)]
 pub struct SentencePiece {
     pieces: Vec<Piece>,
-    algorithm: Algorithm,
+    segmenter: Segmenter,
     /// NORMAL, USER_DEFINED and UNUSED pieces: the ones segmentation can produce.
     normal: HashMap<Box<[u8]>, u32>,
     /// CONTROL, UNKNOWN and BYTE pieces, looked up first (SentencePiece's `PieceToId`).
     reserved: HashMap<Box<[u8]>, u32>,
     /// User-defined pieces: kept whole by the normaliser and by both algorithms.
     user_defined: Option<Trie>,
-    /// Unigram: every piece of `normal`.
-    unigram_trie: Option<Trie>,
     charsmap: Option<CharsMap>,
     add_dummy_prefix: bool,
     remove_extra_whitespaces: bool,
@@ -198,7 +204,7 @@ impl std::fmt::Debug for SentencePiece {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         // The vocabulary itself (257,152 pieces for PaliGemma) is left out.
         f.debug_struct("SentencePiece")
-            .field("algorithm", &self.algorithm)
+            .field("algorithm", &self.algorithm())
             .field("pieces", &self.pieces.len())
             .field("normalizer", &self.normalizer_name)
             .field("byte_fallback", &self.byte_fallback)
@@ -313,16 +319,16 @@ impl SentencePiece {
             min_score = min_score.min(p.score);
             max_score = max_score.max(p.score);
         }
-        let unigram_trie = match algorithm {
+        let segmenter = match algorithm {
             Algorithm::Unigram => {
                 let keys: Vec<(Vec<u8>, u32)> =
                     normal.iter().map(|(k, &v)| (k.to_vec(), v)).collect();
                 if keys.is_empty() {
                     return Err(err("the Unigram model has no pieces to segment with".into()));
                 }
-                Some(Trie::new(keys))
+                Segmenter::Unigram(Trie::new(keys))
             }
-            Algorithm::Bpe => None,
+            Algorithm::Bpe => Segmenter::Bpe,
         };
         let charsmap = match normalizer.precompiled_charsmap() {
             [] => None,
@@ -330,11 +336,10 @@ impl SentencePiece {
         };
 
         let mut sp = Self {
-            algorithm,
+            segmenter,
             normal,
             reserved,
             user_defined: (!user_defined.is_empty()).then(|| Trie::new(user_defined)),
-            unigram_trie,
             charsmap,
             add_dummy_prefix: normalizer.add_dummy_prefix(),
             remove_extra_whitespaces: normalizer.remove_extra_whitespaces(),
@@ -370,7 +375,10 @@ impl SentencePiece {
     }
 
     pub fn algorithm(&self) -> Algorithm {
-        self.algorithm
+        match self.segmenter {
+            Segmenter::Bpe => Algorithm::Bpe,
+            Segmenter::Unigram(_) => Algorithm::Unigram,
+        }
     }
 
     /// Number of pieces (the vocabulary size, every kind of piece included).
@@ -423,9 +431,9 @@ impl SentencePiece {
         if normalized.is_empty() {
             return Ok(Vec::new());
         }
-        let segments = match self.algorithm {
-            Algorithm::Bpe => self.encode_bpe(&normalized),
-            Algorithm::Unigram => self.encode_unigram(&normalized),
+        let segments = match &self.segmenter {
+            Segmenter::Bpe => self.encode_bpe(&normalized),
+            Segmenter::Unigram(trie) => self.encode_unigram(trie, &normalized),
         };
         let mut ids = Vec::with_capacity(segments.len());
         let mut prev_unk = false;
@@ -716,17 +724,13 @@ impl SentencePiece {
     /// SentencePiece's: best path scores are stored as f32, a piece's candidate is compared in
     /// f64 (its score is promoted, and user-defined pieces score `len * max_score - 0.1` in f64),
     /// and an unknown character's candidate is all f32.
-    fn encode_unigram<'a>(&self, text: &'a [u8]) -> Vec<(&'a [u8], u32)> {
+    fn encode_unigram<'a>(&self, trie: &Trie, text: &'a [u8]) -> Vec<(&'a [u8], u32)> {
         #[derive(Clone, Copy)]
         struct Best {
             id: u32,
             score: f32,
             start: Option<usize>,
         }
-        let trie = self
-            .unigram_trie
-            .as_ref()
-            .expect("a Unigram model has its trie");
         let size = text.len();
         let unk_score = self.min_score - UNK_PENALTY;
         let mut best = vec![
