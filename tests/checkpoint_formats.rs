@@ -409,8 +409,15 @@ fn the_authors_converter_output_loads_and_its_expert_role_is_a_flag() {
     droid_stats(8, 8)
         .save_openpi(&dir.join("assets/droid/norm_stats.json"))
         .unwrap();
-    write_tokenizer(dir);
+    // openpi users hold PaliGemma's SentencePiece model, not tokenizer.json (a small BPE model
+    // with PaliGemma's settings stands in for it).
+    std::fs::copy(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/sentencepiece/bpe.model"),
+        dir.join("paligemma_tokenizer.model"),
+    )
+    .unwrap();
     let d = checkpoint::detect(dir, &DetectOptions::default()).unwrap();
+    assert_eq!(d.config.tokenizer, "paligemma_tokenizer.model");
     assert_eq!(d.format, Format::ImleVlaConverted);
     assert_eq!(d.config.model.resolve().unwrap().action_horizon, 16);
     assert_eq!(d.config.robot, "droid");

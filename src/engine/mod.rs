@@ -55,7 +55,7 @@ pub struct EngineOptions {
     pub state_in_prompt: Option<bool>,
     /// A robot preset that replaces the one config.json names.
     pub robot: Option<String>,
-    /// A tokenizer.json to use instead of the checkpoint's.
+    /// A tokenizer (tokenizer.json or SentencePiece .model) to use instead of the checkpoint's.
     pub tokenizer: Option<PathBuf>,
     /// Run on the CPU even in a CUDA build.
     pub force_cpu: bool,
