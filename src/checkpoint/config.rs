@@ -85,14 +85,8 @@ impl Default for HeadsConfig {
     }
 }
 
-/// Which layout the prompt follows where openpi and LeRobot differ.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum PromptStyle {
-    #[default]
-    Openpi,
-    Lerobot,
-}
+/// The prompt layout (defined with the rest of the prompt rules in `preprocess::prompt`).
+pub use crate::preprocess::prompt::PromptFormat as PromptStyle;
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -474,7 +474,7 @@ fn foreign(
             "auto".to_string(),
             Some(layout),
             pad,
-            PromptStyle::Lerobot,
+            PromptStyle::LeRobot,
             // LeRobot's pi0.5 processor always writes the state into the prompt.
             opts.state_in_prompt.unwrap_or(true),
         )

@@ -119,9 +119,7 @@ pub fn write_demo_checkpoint(dir: &Path) -> Result<()> {
         state: Some(range(-2.5, 2.5, 8)),
         actions: range(-1.0, 1.0, 8),
     };
-    stats
-        .save_openpi(&dir.join("norm_stats.json"))
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    stats.save_openpi(&dir.join("norm_stats.json"))?;
     CheckpointConfig {
         model_id: "imle-vla-demo".into(),
         model: ModelSpec::Explicit(Box::new(cfg)),

@@ -86,7 +86,7 @@ pub fn summary_lines(d: &Detected) -> Vec<String> {
         "prompt: {} layout, state {}{}, at most {} tokens",
         match c.prompt_style {
             PromptStyle::Openpi => "openpi",
-            PromptStyle::Lerobot => "LeRobot",
+            PromptStyle::LeRobot => "LeRobot",
         },
         if c.state_in_prompt {
             "in the prompt"

@@ -30,7 +30,7 @@ use crate::model::{
 };
 use crate::preprocess::image as img;
 use crate::preprocess::norm_stats::{self, NormStats, QuantileEps};
-use crate::preprocess::prompt::{self, PromptFormat};
+use crate::preprocess::pipeline::{ModelShape, Preprocessor, PromptLayout};
 use crate::preprocess::robot::{RobotPreset, MODEL_SLOTS};
 use crate::preprocess::tokenizer::PromptTokenizer;
 
@@ -85,6 +85,12 @@ impl PreparedRequest {
     pub fn head_index(&self) -> usize {
         self.head
     }
+
+    /// What the model will see: the images per camera slot and the prompt tokens (for checking
+    /// that serving and training prepare an observation alike).
+    pub fn model_inputs(&self) -> (&[Option<Vec<f32>>], &[u32]) {
+        (&self.images, &self.tokens)
+    }
 }
 
 /// The loaded policy: backbone, heads, preprocessing.
@@ -93,13 +99,8 @@ pub struct Engine {
     backbone: Pi05Backbone,
     heads: Vec<Box<dyn ActionHead>>,
     default_head: usize,
-    tokenizer: PromptTokenizer,
-    stats: Option<NormStats>,
-    quantile_eps: QuantileEps,
+    pre: Preprocessor,
     robot: RobotPreset,
-    state_in_prompt: bool,
-    state_pad_to: Option<usize>,
-    prompt_format: PromptFormat,
     metadata: ModelMetadata,
     device: Device,
     prefix_group_tokens: usize,
@@ -156,6 +157,31 @@ pub fn load_model(d: &Detected, dtype: DType, device: &Device) -> Result<LoadedM
         backbone,
         heads,
     })
+}
+
+/// The checkpoint's preprocessing (shared with the trainer: `train::sample::SampleEncoder`).
+pub fn preprocessor(
+    ck: &CheckpointConfig,
+    cfg: &Pi05Config,
+    tokenizer: PromptTokenizer,
+    stats: Option<NormStats>,
+    eps: QuantileEps,
+) -> Preprocessor {
+    Preprocessor::new(
+        ModelShape {
+            image_size: cfg.vision.image_size as u32,
+            horizon: cfg.action_horizon,
+            action_dim: cfg.action_dim,
+        },
+        PromptLayout {
+            state_in_prompt: ck.state_in_prompt,
+            state_pad_to: ck.state_pad_to,
+            format: ck.prompt_style,
+        },
+        tokenizer,
+        stats,
+        eps,
+    )
 }
 
 /// The robot preset a checkpoint names, or the one its LeRobot features describe (`auto`).
@@ -245,7 +271,7 @@ impl Engine {
             bail!("no tokenizer at {}: {TOKENIZER_FIX}", tok_path.display());
         }
         let tokenizer = PromptTokenizer::from_file(&tok_path, ck.max_token_len)
-            .map_err(|e| anyhow::anyhow!("tokenizer {}: {e}", tok_path.display()))?;
+            .with_context(|| format!("tokenizer {}", tok_path.display()))?;
         if tokenizer.vocab_size() > cfg.vocab_size {
             bail!(
                 "tokenizer {} has {} tokens but the model's vocabulary is {}",
@@ -309,21 +335,14 @@ impl Engine {
                 None => "single".into(),
             },
         };
+        let pre = preprocessor(ck, &cfg, tokenizer, stats, quantile_eps);
         Ok(Engine {
             cfg,
             backbone,
             heads,
             default_head,
-            tokenizer,
-            stats,
-            quantile_eps,
+            pre,
             robot,
-            state_in_prompt: ck.state_in_prompt,
-            state_pad_to: ck.state_pad_to,
-            prompt_format: match ck.prompt_style {
-                PromptStyle::Openpi => PromptFormat::Openpi,
-                PromptStyle::Lerobot => PromptFormat::LeRobot,
-            },
             metadata,
             prefix_group_tokens: match opts.prefix_group_tokens {
                 Some(0) | None => usize::MAX,
@@ -409,18 +428,12 @@ impl Engine {
                 )));
             }
         }
-        let size = self.cfg.vision.image_size as u32;
-        let mut images = Vec::with_capacity(MODEL_SLOTS.len());
-        for slot in MODEL_SLOTS {
-            images.push(match obs.images.get(slot) {
-                None => None,
-                Some(data) => {
-                    let rgb =
-                        img::decode(data, slot).map_err(|e| EngineError::invalid(e.to_string()))?;
-                    Some(img::to_chw_unit(&img::resize_with_pad(&rgb, size, size)))
-                }
-            });
+        let mut decoded = std::collections::BTreeMap::new();
+        for (slot, data) in &obs.images {
+            let rgb = img::decode(data, slot).map_err(|e| EngineError::invalid(e.to_string()))?;
+            decoded.insert(slot.as_str(), rgb);
         }
+        let images = self.pre.images(|slot| decoded.get(slot));
 
         let want = self.metadata.state_dim;
         if obs.state.len() != want {
@@ -436,29 +449,12 @@ impl Engine {
                 obs.state[i]
             )));
         }
-        let bins = if self.state_in_prompt && want > 0 {
-            let stats = self
-                .stats
-                .as_ref()
-                .and_then(|s| s.state.as_ref())
-                .ok_or_else(|| {
-                    EngineError::internal("state stats missing (checked at load)".to_string())
-                })?;
-            Some(
-                prompt::pi05_state_bins(stats, &obs.state, self.quantile_eps, self.state_pad_to)
-                    .map_err(|e| EngineError::invalid(e.to_string()))?,
-            )
-        } else {
-            None
-        };
         if obs.prompt.trim().is_empty() {
             return Err(EngineError::invalid("prompt is empty"));
         }
-        let segments =
-            prompt::pi05_prompt_segments(&obs.prompt, bins.as_deref(), self.prompt_format);
         let tokens = self
-            .tokenizer
-            .encode_segments(&segments)
+            .pre
+            .tokens(&obs.state, &obs.prompt)
             .map_err(|e| EngineError::invalid(e.to_string()))?;
         let noise = noise::draw(&params.noise, self.cfg.action_horizon * self.cfg.action_dim)?;
         Ok(PreparedRequest {
@@ -549,16 +545,7 @@ impl Engine {
             let head_s = t1.elapsed().as_secs_f64();
             for (row, &i) in actions.into_iter().zip(rows) {
                 let mut flat: Vec<f32> = row.into_iter().flatten().collect();
-                if let Some(stats) = &self.stats {
-                    norm_stats::unnormalize_actions_quantile_with(
-                        &stats.actions,
-                        &mut flat,
-                        hz,
-                        d,
-                        self.quantile_eps,
-                    )
-                    .map_err(|e| anyhow::anyhow!("{e}"))?;
-                }
+                self.pre.decode_actions(&mut flat)?;
                 let actions = norm_stats::trim_actions(&flat, hz, d, self.robot.action_dim);
                 out[i] = Some(InferResult {
                     actions,
@@ -597,8 +584,8 @@ impl Engine {
             );
         }
         obs.state = match self
-            .stats
-            .as_ref()
+            .pre
+            .stats()
             .and_then(|st| st.state.as_ref())
             .and_then(|st| st.mean.clone())
         {

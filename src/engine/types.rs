@@ -4,18 +4,7 @@
 use std::collections::BTreeMap;
 use std::fmt;
 
-/// One camera view as a client sent it.
-#[derive(Clone, Debug)]
-pub enum ImageData {
-    /// Row-major uint8 RGB, `height x width x 3`.
-    Raw {
-        height: u32,
-        width: u32,
-        data: Vec<u8>,
-    },
-    /// JPEG or PNG file bytes.
-    Encoded(Vec<u8>),
-}
+pub use crate::preprocess::image::ImageData;
 
 /// One robot observation, keyed by the model's camera slot names (`base_0_rgb`, ...).
 #[derive(Clone, Debug, Default)]

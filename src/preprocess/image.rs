@@ -10,11 +10,23 @@ use image::{ImageFormat, ImageReader, Limits};
 pub use ::image::RgbImage;
 
 use super::error::PreprocessError;
-use crate::engine::ImageData;
 
 /// Largest accepted side, raw or encoded. Far above any camera a policy sees (openpi clients send
 /// 224x224), small enough that a hostile request cannot make us allocate gigabytes.
 pub const MAX_IMAGE_SIDE: u32 = 4096;
+
+/// One camera view as a client sent it.
+#[derive(Clone, Debug)]
+pub enum ImageData {
+    /// Row-major uint8 RGB, `height x width x 3`.
+    Raw {
+        height: u32,
+        width: u32,
+        data: Vec<u8>,
+    },
+    /// JPEG or PNG file bytes.
+    Encoded(Vec<u8>),
+}
 
 /// Turn one client image into RGB8, rejecting anything malformed with a message naming `camera`.
 pub fn decode(img: &ImageData, camera: &str) -> Result<RgbImage, PreprocessError> {

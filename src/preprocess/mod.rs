@@ -7,6 +7,7 @@
 pub mod error;
 pub mod image;
 pub mod norm_stats;
+pub mod pipeline;
 pub mod prompt;
 pub mod resample;
 pub mod robot;

@@ -23,8 +23,10 @@ use super::norm_stats::{normalize_quantile_f64, QuantileEps, Stats};
 /// Number of state bins.
 pub const STATE_BINS: usize = 256;
 
-/// Which implementation's prompt layout to follow where they differ (only without state).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+/// Which implementation's prompt layout to follow where they differ (only without state). The
+/// one definition: a checkpoint's `prompt_style` key names one of these (`openpi`, `lerobot`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum PromptFormat {
     /// openpi's `PaligemmaTokenizer`: without state, the task then a separately encoded `"\n"`.
     #[default]

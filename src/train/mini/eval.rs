@@ -173,15 +173,13 @@ pub fn closed_loop(
                         seed.wrapping_mul(1_000_003) + query * 10_007 + i as u64,
                     ),
                 };
-                engine
-                    .prepare(&observation(sims[i].pos), &params)
-                    .map_err(|e| anyhow::anyhow!("{e}"))
+                Ok(engine.prepare(&observation(sims[i].pos), &params)?)
             })
             .collect::<Result<Vec<_>>>()?;
         query += 1;
         let results = engine.infer_batch(reqs);
         for (&i, r) in active.iter().zip(results) {
-            let r = r.map_err(|e| anyhow::anyhow!("{e}"))?;
+            let r = r?;
             for k in 0..execute.min(r.horizon) {
                 if sims[i].at_goal() {
                     break;
@@ -224,11 +222,9 @@ pub fn frequency(engine: &Engine, head: &str, iters: usize) -> Result<f64> {
             flow_steps: None,
             noise: NoiseSource::Seed(k),
         };
-        let req = engine
-            .prepare(&obs, &p)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let req = engine.prepare(&obs, &p)?;
         for r in engine.infer_batch(vec![req]) {
-            r.map_err(|e| anyhow::anyhow!("{e}"))?;
+            r?;
         }
         Ok(())
     };

@@ -133,8 +133,7 @@ pub fn init_checkpoint(dir: &Path, dataset: &Path, seed: u64) -> Result<()> {
         state: Some(stats_of(&states)),
         actions: stats_of(&actions),
     }
-    .save_openpi(&dir.join("norm_stats.json"))
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    .save_openpi(&dir.join("norm_stats.json"))?;
     write_config(dir, None, None)
 }
 
