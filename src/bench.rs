@@ -155,6 +155,69 @@ where
     Ok((median_p99(&mut a), median_p99(&mut b)))
 }
 
+/// Floating-point operations of the model's parts (multiply-adds count 2; the matrix products and
+/// attention products only: norms, activations and softmax are a rounding error next to them).
+pub mod flops {
+    use crate::model::Pi05Config;
+
+    /// SigLIP and the projector, per image.
+    pub fn vision(cfg: &Pi05Config) -> f64 {
+        let v = &cfg.vision;
+        let p = v.num_patches() as f64;
+        let (h, i) = (v.hidden_size as f64, v.intermediate_size as f64);
+        let patch = 2.0 * p * (3 * v.patch_size * v.patch_size) as f64 * h;
+        let layer = 4.0 * 2.0 * p * h * h + 2.0 * 2.0 * p * p * h + 2.0 * 2.0 * p * h * i;
+        patch + v.num_hidden_layers as f64 * layer + 2.0 * p * h * cfg.vlm.width as f64
+    }
+
+    /// The Gemma VLM over one observation's `len` valid prefix positions.
+    pub fn language(cfg: &Pi05Config, len: usize) -> f64 {
+        let g = &cfg.vlm;
+        let (l, w) = (len as f64, g.width as f64);
+        let (q, kv) = (
+            (g.num_heads * g.head_dim) as f64,
+            (g.num_kv_heads * g.head_dim) as f64,
+        );
+        let proj = 2.0 * l * w * (2.0 * q + 2.0 * kv);
+        let attn = 2.0 * 2.0 * l * l * q;
+        let mlp = 3.0 * 2.0 * l * w * g.mlp_dim as f64;
+        g.depth as f64 * (proj + attn + mlp)
+    }
+
+    /// One action-expert pass for one row over `prefix_len` cached positions.
+    pub fn expert_step(cfg: &Pi05Config, prefix_len: usize) -> f64 {
+        let g = &cfg.expert;
+        let t = cfg.action_horizon as f64;
+        let w = g.width as f64;
+        let (q, kv) = (
+            (g.num_heads * g.head_dim) as f64,
+            (g.num_kv_heads * g.head_dim) as f64,
+        );
+        let proj = 2.0 * t * w * (2.0 * q + 2.0 * kv);
+        let attn = 2.0 * 2.0 * t * (prefix_len as f64 + t) * q;
+        let mlp = 3.0 * 2.0 * t * w * g.mlp_dim as f64;
+        let io = 2.0 * 2.0 * t * w * cfg.action_dim as f64;
+        g.depth as f64 * (proj + attn + mlp) + io
+    }
+}
+
+/// The machine's own matrix-product speed for `dtype` on `dev`, GFLOP/s: the best of a few
+/// 1024-cube products through the same candle matmul the model uses.
+pub fn matmul_probe(dtype: DType, dev: &Device) -> Result<f64> {
+    let n = 1024;
+    let a = Tensor::randn(0f32, 1.0, (n, n), dev)?.to_dtype(dtype)?;
+    let b = Tensor::randn(0f32, 1.0, (n, n), dev)?.to_dtype(dtype)?;
+    a.matmul(&b)?; // warm-up: thread pool, page faults
+    let mut best = f64::INFINITY;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let c = a.matmul(&b)?;
+        c.flatten_all()?.get(0)?; // forces the work on lazy devices
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (n * n * n) as f64 / best / 1e9)
+}
+
 /// Run the benchmark and print one `key=value` line per figure.
 pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
     let m = load_model(config)?;
@@ -171,6 +234,11 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
         std::thread::available_parallelism()
             .map(|n| n.get())
             .unwrap_or(1)
+    );
+    let peak = matmul_probe(m.backbone.dtype(), &dev)?;
+    println!(
+        "bench probe dtype={:?} matmul_1024_gflops={peak:.1}",
+        m.backbone.dtype()
     );
     for &b in &opts.batches {
         let n_img = b * opts.cameras;
@@ -291,6 +359,37 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             m.name,
             step_med * 1e3
         );
+        // Achieved speed per part against the probe's peak for this dtype.
+        let (vis_med, _) = time(opts, || {
+            if n_img > 0 {
+                m.backbone.embed_images(&images)?;
+            }
+            Ok(())
+        })?;
+        let prefix_len = opts.cameras * cfg.vision.num_patches() + opts.tokens;
+        let lang_med = (bb_med - vis_med).max(1e-9);
+        for (part, work, secs) in [
+            ("vision", n_img as f64 * flops::vision(&cfg), vis_med),
+            (
+                "language_prefix",
+                b as f64 * flops::language(&cfg, prefix_len),
+                lang_med,
+            ),
+            (
+                "expert_step",
+                b as f64 * flops::expert_step(&cfg, prefix_len),
+                step_med,
+            ),
+        ] {
+            let gflops = work / secs / 1e9;
+            println!(
+                "bench config={} batch={b} part={part} gflop={:.3} median_ms={:.3} gflops={gflops:.1} fraction_of_peak={:.3}",
+                m.name,
+                work / 1e9,
+                secs * 1e3,
+                gflops / peak
+            );
+        }
         let ratio = head_times[0] / head_times[1];
         let bound = (bb_med + 10.0 * step_med) / (bb_med + step_med);
         println!(
@@ -302,4 +401,22 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
         );
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::flops;
+    use crate::model::Pi05Config;
+
+    #[test]
+    fn small_droid_backbone_work_matches_the_published_estimate() {
+        // bench-configs.md: two 224 px cameras + 40 valid tokens = 552 prefix positions, a
+        // backbone of ~6.7 GFLOP. Our count (matrix and attention products only) must land within
+        // 8% of it; norms and activations are what it leaves out.
+        let cfg = Pi05Config::small_droid();
+        let total = 2.0 * flops::vision(&cfg) + flops::language(&cfg, 2 * 256 + 40);
+        assert!((6.2e9..7.2e9).contains(&total), "{total:e}");
+        // The expert step grows with the prefix it attends to.
+        assert!(flops::expert_step(&cfg, 552) > flops::expert_step(&cfg, 100));
+    }
 }
