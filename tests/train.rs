@@ -60,7 +60,7 @@ fn m1_loss_is_plain_mse_of_the_generator() {
     let (l, winners) = tr
         .cimle_loss(&batch, &mut StdRng::seed_from_u64(9))
         .unwrap();
-    assert_eq!(winners, vec![0; 4]);
+    assert_eq!(winners, vec![Some(0); 4]);
 
     // The same noise, through the expert by hand: mean((z - v(z, 1) - a)^2).
     let cfg = mini::mini_config();
@@ -130,7 +130,7 @@ fn cimle_winners_are_the_nearest_of_the_generated_candidates() {
             })
             .collect();
         let best = (0..m).min_by(|&a, &b| dist[a].total_cmp(&dist[b])).unwrap();
-        assert_eq!(winners[i], best, "sample {i}: distances {dist:?}");
+        assert_eq!(winners[i], Some(best), "sample {i}: distances {dist:?}");
     }
 }
 
@@ -499,4 +499,229 @@ fn the_default_model_loads_and_answers_with_both_heads() {
             r.actions
         );
     }
+}
+
+fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// The training step against the IMLE-VLA authors' LeRobot fork (`pi05-imle-tiny`, made by
+/// running their `_forward_imle`): the checkpoint loaded through `checkpoint::detect` (main
+/// weights), the trainer's own candidate pass, distances (`mse-true-dims`: mean over the chunk and
+/// the 7 true action dims), argmin and per-element loss on the fixture's noise. Tolerance 1e-4
+/// (the bound): both sides are f32 and differ by summation order and f32
+/// transcendentals; the measured differences are printed (~1e-6).
+#[test]
+fn the_cimle_step_matches_the_authors_lerobot_fork() {
+    use imle_vla::checkpoint::{self, DetectOptions, WeightSet};
+    use imle_vla::model::{CimleOutput, PrefixInputs};
+    use imle_vla::train::loss::Distance;
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pi05-imle-tiny");
+    let dev = Device::Cpu;
+    let opts = DetectOptions {
+        weight_set: Some(WeightSet::Main),
+        ..Default::default()
+    };
+    let d = checkpoint::detect(&dir, &opts).unwrap();
+    let tc = TrainConfig {
+        m: 2,
+        distance: Distance::MseTrueDims,
+        output: CimleOutput::Direct,
+        ..Default::default()
+    };
+    let tr = Trainer::from_detected(&d, tc, &dev).unwrap();
+    // The robot's 7 action dims come from the checkpoint's LeRobot features.
+    assert_eq!(tr.action_dims(), 7);
+    let t = candle_core::safetensors::load(dir.join("inputs.safetensors"), &dev).unwrap();
+    let out = candle_core::safetensors::load(dir.join("outputs.safetensors"), &dev).unwrap();
+
+    // The prefix of both rows: present cameras and valid tokens, packed as the trainer packs a
+    // batch of samples.
+    let toks = t["tokens"].to_vec2::<i64>().unwrap();
+    let tm = t["masks"].to_vec2::<u8>().unwrap();
+    let im = [
+        t["img_mask_0"].to_vec1::<u8>().unwrap(),
+        t["img_mask_1"].to_vec1::<u8>().unwrap(),
+    ];
+    let (mut imgs, mut per, mut tokens) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..2 {
+        let mut n = 0;
+        for (c, key) in ["image_0", "image_1"].iter().enumerate() {
+            if im[c][r] != 0 {
+                imgs.push(t[*key].narrow(0, r, 1).unwrap());
+                n += 1;
+            }
+        }
+        per.push(n);
+        tokens.push(
+            toks[r]
+                .iter()
+                .zip(&tm[r])
+                .filter(|(_, &m)| m != 0)
+                .map(|(&x, _)| x as u32)
+                .collect::<Vec<u32>>(),
+        );
+    }
+    let imgs = Tensor::cat(&imgs, 0).unwrap();
+    let inp = PrefixInputs {
+        images: Some(&imgs),
+        images_per_obs: &per,
+        tokens: &tokens,
+    };
+    let cache = tr.backbone().prefix(&inp, false).unwrap().cache;
+    let step = tr
+        .cimle_step(&cache, &t["actions"], &t["imle_noise"])
+        .unwrap();
+
+    // Candidates, rows b*k + j as the fixture's [b, j].
+    let cands = step
+        .candidates
+        .as_ref()
+        .unwrap()
+        .reshape((2, 2, 50, 32))
+        .unwrap();
+    let dc = max_abs(&cands, &out["imle_candidates"]);
+    eprintln!("candidates: max abs diff {dc:e}");
+    assert!(dc < 1e-4, "candidates differ by {dc}");
+    // And they are what the engine's cimle head, loaded the normal way, serves for that noise:
+    // training and serving read the expert's output by the same rule.
+    let served = imle_vla::engine::load_model(&d, DType::F32, &dev).unwrap();
+    let head = served.heads.iter().find(|h| h.name() == "cimle").unwrap();
+    let ctx = head
+        .expert()
+        .suffix_context(&served.backbone.prefix(&inp, false).unwrap().cache, 2)
+        .unwrap();
+    let s = head.sample(&ctx, &t["imle_noise"], None).unwrap();
+    let ds = max_abs(&s, step.candidates.as_ref().unwrap());
+    eprintln!("candidates vs the served cimle head: max abs diff {ds:e}");
+    assert!(ds < 1e-5, "trainer and engine differ by {ds}");
+
+    // Distances and the argmin.
+    let want = out["imle_dists"].to_vec2::<f32>().unwrap();
+    let dd = step
+        .dists
+        .iter()
+        .flatten()
+        .zip(want.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    eprintln!(
+        "distances {:?} vs {want:?}: max abs diff {dd:e}",
+        step.dists
+    );
+    assert!(dd < 1e-4, "distances differ by {dd}");
+    let best: Vec<Option<usize>> = out["imle_best_idx"]
+        .to_vec1::<i64>()
+        .unwrap()
+        .iter()
+        .map(|&j| Some(j as usize))
+        .collect();
+    assert_eq!(step.winners, best);
+    // The fixture's rows pick different candidates, so a fixed index could not pass.
+    assert_eq!(best, vec![Some(0), Some(1)]);
+
+    // The per-element loss of the recomputed winners, and the fork's scalar loss: the mean over
+    // the 7 true dims (`PI05Policy.forward` keeps `[..., :7]`).
+    let dl = max_abs(&step.sq_err, &out["imle_loss"]);
+    eprintln!("per-element loss: max abs diff {dl:e}");
+    assert!(dl < 1e-4, "loss differs by {dl}");
+    let want_loss = out["imle_loss"]
+        .narrow(2, 0, 7)
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let got_loss = step.loss.unwrap().to_scalar::<f32>().unwrap();
+    eprintln!("loss {got_loss} vs {want_loss}");
+    assert!((got_loss - want_loss).abs() < 1e-4 * want_loss.max(1.0));
+    // The fork's statistics: mean distance, best distance without and with gradient.
+    let stats = out["imle_stats"].to_vec1::<f64>().unwrap();
+    let flat: Vec<f32> = step.dists.iter().flatten().copied().collect();
+    let mean = flat.iter().sum::<f32>() / 4.0;
+    let best_mean = step.dists.iter().map(|r| r[0].min(r[1])).sum::<f32>() / 2.0;
+    assert!(
+        (mean as f64 - stats[0]).abs() < 1e-4,
+        "{mean} vs {}",
+        stats[0]
+    );
+    assert!(
+        (best_mean as f64 - stats[1]).abs() < 1e-4,
+        "{best_mean} vs {}",
+        stats[1]
+    );
+    assert!(
+        (got_loss as f64 - stats[2]).abs() < 1e-4,
+        "{got_loss} vs {}",
+        stats[2]
+    );
+
+    // mse-all-dims reads all 32 dims: on this fixture's targets (padding zero, candidates not)
+    // its distances are different numbers, so the option is not a no-op here.
+    let tr32 = Trainer::from_detected(
+        &d,
+        TrainConfig {
+            distance: Distance::MseAllDims,
+            output: CimleOutput::Direct,
+            ..Default::default()
+        },
+        &dev,
+    )
+    .unwrap();
+    let s32 = tr32
+        .cimle_step(&cache, &t["actions"], &t["imle_noise"])
+        .unwrap();
+    let all = out["imle_candidates"]
+        .broadcast_sub(&t["actions"].unsqueeze(1).unwrap())
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .mean((2, 3))
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    for (g, w) in s32.dists.iter().flatten().zip(all.iter().flatten()) {
+        assert!((g - w).abs() < 1e-4, "all-dims distance {g} vs {w}");
+    }
+    assert!((s32.dists[0][0] - step.dists[0][0]).abs() > 1e-3);
+}
+
+/// Epsilon drops a sample whose candidates all lie inside it (no fallback to the nearest): with
+/// a huge epsilon every sample is dropped and the step updates nothing; with a tiny one all stay.
+#[test]
+fn epsilon_drops_samples_whose_candidates_are_all_inside_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ck, samples) = setup(tmp.path());
+    let tc = |eps: f32| TrainConfig {
+        m: 2,
+        epsilon: Some(eps),
+        batch_size: 4,
+        lr: 1e-2,
+        warmup: 0,
+        ..Default::default()
+    };
+    let mut tr = trainer(&ck, tc(1e6));
+    let before = snapshot(&tr);
+    let s = tr.train_step(&samples).unwrap();
+    assert_eq!((s.kept, s.step), (0, 1));
+    assert!(
+        snapshot(&tr) == before,
+        "a step with every sample dropped changed weights"
+    );
+    let batch: Vec<&Sample> = samples.iter().take(3).collect();
+    let (_, w) = tr
+        .cimle_loss(&batch, &mut StdRng::seed_from_u64(1))
+        .unwrap();
+    assert_eq!(w, vec![None; 3]);
+    let mut tr = trainer(&ck, tc(1e-6));
+    let s = tr.train_step(&samples).unwrap();
+    assert_eq!(s.kept, 4);
+    assert!(snapshot(&tr) != before);
 }

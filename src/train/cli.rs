@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 
+use super::loss::Distance;
 use super::run::{self, RunOptions, MODEL_FILE};
 use super::trainer::{Objective, TrainConfig};
 use crate::engine::CheckpointConfig;
@@ -28,9 +29,14 @@ pub struct TrainArgs {
     /// Candidates per sample (1 = plain L2 regression).
     #[arg(long, default_value_t = 2)]
     pub m: usize,
-    /// Reject candidates closer than this (Euclidean, normalised chunk) before assignment.
+    /// Reject candidates closer than this (a Euclidean norm over the elements --distance reads,
+    /// normalised space) before assignment; a sample with none left is dropped from the step.
     #[arg(long)]
     pub epsilon: Option<f32>,
+    /// Candidate distance and loss: mse-true-dims (the authors' LeRobot fork), mse-all-dims
+    /// (their JAX fork: padded dims trained toward 0), euclidean (unsquared, IMLE Policy).
+    #[arg(long, value_enum, default_value = "mse-true-dims")]
+    pub distance: Distance,
     /// Initial head weights (a head file or full checkpoint; default: the checkpoint's weights,
     /// i.e. its flow head).
     #[arg(long)]
@@ -93,7 +99,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let ck = CheckpointConfig::load(&a.checkpoint)?;
     let cfg = ck.model.resolve()?;
     let weights = a.checkpoint.join(&ck.weights);
-    let (_, samples) = run::load_samples(&a.checkpoint, &a.dataset, &a.cameras)?;
+    let (enc, samples) = run::load_samples(&a.checkpoint, &a.dataset, &a.cameras)?;
     eprintln!(
         "{} training frames from {}",
         samples.len(),
@@ -103,6 +109,9 @@ pub fn train(a: TrainArgs) -> Result<()> {
         objective: a.objective,
         m: a.m,
         epsilon: a.epsilon,
+        distance: a.distance,
+        // The robot's dims are those the action stats describe; the rest is padding.
+        action_dims: Some(run::robot_action_dims(&enc)?),
         output: match a.output {
             OutputArg::Residual => CimleOutput::Residual,
             OutputArg::Direct => CimleOutput::Direct,

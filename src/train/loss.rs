@@ -3,37 +3,87 @@
 
 use candle_core::{Result, Tensor};
 
-use crate::model::pi05::{joint_forward, ActionExpert, JointInputs, Pi05Backbone};
-use crate::model::CimleOutput;
+use serde::{Deserialize, Serialize};
 
-/// Squared L2 distance over the flattened chunk from each of the `m` candidates of sample `i`
-/// (`cands` `[B*m, H, D]`, rows `i*m..(i+1)*m`) to `target` `[B, H, D]`: `[B][m]`.
-pub fn candidate_distances(cands: &Tensor, target: &Tensor, m: usize) -> Result<Vec<Vec<f32>>> {
-    let (b, h, d) = target.dims3()?;
-    let c = cands.reshape((b, m, h * d))?;
-    let t = target.reshape((b, 1, h * d))?;
-    let dist = c.broadcast_sub(&t)?.sqr()?.sum(2)?;
-    dist.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>()
+use crate::model::pi05::{joint_forward, ActionExpert, JointInputs, Pi05Backbone};
+
+/// How a candidate's distance to the ground-truth chunk is measured, and so which objective the
+/// winner is trained on (the assignment's argmin is the same for all three on the same dims; the
+/// loss is not).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Distance {
+    /// Mean squared error over the chunk and the robot's own action dims (the IMLE-VLA authors'
+    /// LeRobot fork: padded dims neither chosen on nor trained).
+    #[default]
+    MseTrueDims,
+    /// Mean squared error over all the model's action dims (the authors' JAX fork: padded dims
+    /// are trained toward 0).
+    MseAllDims,
+    /// Unsquared Euclidean norm of the flattened chunk over the robot's dims (IMLE Policy). Its
+    /// m = 2 optimum sits on the modes instead of filling between them (see cimle.md).
+    Euclidean,
 }
 
-/// The winner of each sample: the nearest candidate, skipping candidates whose Euclidean
-/// distance is below `epsilon` (RS-IMLE's rejection) unless all are; ties go to the first.
-pub fn assign_nearest(dist: &[Vec<f32>], epsilon: Option<f32>) -> Vec<usize> {
-    dist.iter()
+impl Distance {
+    /// The action dims this distance reads: the first `true_dims` or all `model_dims`.
+    pub fn dims(self, true_dims: usize, model_dims: usize) -> usize {
+        match self {
+            Distance::MseAllDims => model_dims,
+            Distance::MseTrueDims | Distance::Euclidean => true_dims,
+        }
+    }
+
+    /// The distance from a sum of squares over `n` elements.
+    pub fn from_sq_sum(self, sq: f32, n: usize) -> f32 {
+        match self {
+            Distance::Euclidean => sq.sqrt(),
+            Distance::MseTrueDims | Distance::MseAllDims => sq / n as f32,
+        }
+    }
+
+    /// The training loss from the per-element squared error `[B, H, D]` of the kept winners:
+    /// the mean of the per-example distance, differentiable.
+    pub fn loss(self, sq_err: &Tensor, true_dims: usize) -> Result<Tensor> {
+        let d = sq_err.dim(2)?;
+        let used = sq_err.narrow(2, 0, self.dims(true_dims, d))?;
+        match self {
+            Distance::MseTrueDims | Distance::MseAllDims => used.mean_all(),
+            Distance::Euclidean => used.sum((1, 2))?.sqrt()?.mean_all(),
+        }
+    }
+}
+
+/// Sum of squared differences over the chunk and the first `dims` action dims from each of the
+/// `m` candidates of sample `i` (`cands` `[B*m, H, D]`, rows `i*m..(i+1)*m`) to `target`
+/// `[B, H, D]`: `[B][m]`.
+pub fn candidate_sq_sums(
+    cands: &Tensor,
+    target: &Tensor,
+    m: usize,
+    dims: usize,
+) -> Result<Vec<Vec<f32>>> {
+    let (b, h, d) = target.dims3()?;
+    let c = cands.reshape((b, m, h, d))?.narrow(3, 0, dims)?;
+    let t = target.reshape((b, 1, h, d))?.narrow(3, 0, dims)?;
+    let sq = c.broadcast_sub(&t)?.sqr()?.sum((2, 3))?;
+    sq.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>()
+}
+
+/// The winner of each sample from its candidates' sums of squares: the nearest, ties to the
+/// first. With `epsilon` (a Euclidean radius over the same elements, RS-IMLE's rejection),
+/// candidates closer than it are skipped, and a sample whose candidates are all inside it is
+/// dropped (`None`), as IMLE Policy drops it: falling back to the nearest would train exactly
+/// the candidates the rejection is there to keep away from.
+pub fn assign_nearest(sq: &[Vec<f32>], epsilon: Option<f32>) -> Vec<Option<usize>> {
+    let eps2 = epsilon.map(|e| e * e);
+    sq.iter()
         .map(|row| {
-            let eps2 = epsilon.map(|e| e * e);
-            let pick = |allow: &dyn Fn(f32) -> bool| {
-                row.iter()
-                    .enumerate()
-                    .filter(|(_, &x)| allow(x))
-                    .min_by(|a, b| a.1.total_cmp(b.1))
-                    .map(|(j, _)| j)
-            };
-            match eps2 {
-                Some(e2) => pick(&|x| x >= e2).or_else(|| pick(&|_| true)),
-                None => pick(&|_| true),
-            }
-            .unwrap_or(0)
+            row.iter()
+                .enumerate()
+                .filter(|(_, &x)| eps2.is_none_or(|e2| x >= e2))
+                .min_by(|a, b| a.1.total_cmp(b.1))
+                .map(|(j, _)| j)
         })
         .collect()
 }
@@ -41,11 +91,6 @@ pub fn assign_nearest(dist: &[Vec<f32>], epsilon: Option<f32>) -> Vec<usize> {
 /// Mean squared error over all elements.
 pub fn mse(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
     (pred - target)?.sqr()?.mean_all()
-}
-
-/// The cIMLE generator's output from the expert's velocity at t = 1.
-pub fn generator_output(z: &Tensor, v: Tensor, output: CimleOutput) -> Result<Tensor> {
-    output.apply(z, v)
 }
 
 /// pi0.5's flow-matching point: `x_t = t * noise + (1 - t) * actions` and the target velocity
@@ -94,23 +139,49 @@ mod tests {
         let target = Tensor::new(&[[[1f32], [1.0]], [[-2.0], [0.0]]], &dev).unwrap();
         let cands = Tensor::new(
             &[
-                [[0f32], [0.0]], // dist 2
-                [[1.1], [0.9]],  // dist 0.02 <- nearest for sample 0
+                [[0f32], [0.0]], // sq 2
+                [[1.1], [0.9]],  // sq 0.02 <- nearest for sample 0
                 [[5.0], [5.0]],  // far
-                [[-2.0], [3.0]], // dist 9
-                [[0.0], [0.0]],  // dist 4
-                [[-2.5], [0.5]], // dist 0.5 <- nearest for sample 1
+                [[-2.0], [3.0]], // sq 9
+                [[0.0], [0.0]],  // sq 4
+                [[-2.5], [0.5]], // sq 0.5 <- nearest for sample 1
             ],
             &dev,
         )
         .unwrap();
-        let d = candidate_distances(&cands, &target, 3).unwrap();
-        assert!((d[0][1] - 0.02).abs() < 1e-5 && (d[1][2] - 0.5).abs() < 1e-5);
-        assert_eq!(assign_nearest(&d, None), vec![1, 2]);
+        let sq = candidate_sq_sums(&cands, &target, 3, 1).unwrap();
+        assert!((sq[0][1] - 0.02).abs() < 1e-5 && (sq[1][2] - 0.5).abs() < 1e-5);
+        assert_eq!(assign_nearest(&sq, None), vec![Some(1), Some(2)]);
         // epsilon 0.5 rejects sample 0's 0.14-away candidate, and sample 1's (0.707) stays.
-        assert_eq!(assign_nearest(&d, Some(0.5)), vec![0, 2]);
-        // When every candidate is too close the nearest is still used.
-        assert_eq!(assign_nearest(&[vec![0.01, 0.001]], Some(1.0)), vec![1]);
+        assert_eq!(assign_nearest(&sq, Some(0.5)), vec![Some(0), Some(2)]);
+        // When every candidate is inside epsilon the sample is dropped, not given the nearest.
+        assert_eq!(assign_nearest(&[vec![0.01, 0.001]], Some(1.0)), vec![None]);
+        // The three distances on the same sums: mean over the 2 elements, or the norm.
+        assert_eq!(Distance::MseTrueDims.from_sq_sum(0.5, 2), 0.25);
+        assert_eq!(Distance::Euclidean.from_sq_sum(0.25, 2), 0.5);
+    }
+
+    #[test]
+    fn distances_read_the_dims_they_name() {
+        let dev = Device::Cpu;
+        // One sample, chunk [1 step, 3 dims]: the robot has 2 dims, the third is padding.
+        let target = Tensor::new(&[[[0f32, 0.0, 0.0]]], &dev).unwrap();
+        let cands = Tensor::new(&[[[3f32, 0.0, 10.0]], [[1.0, 1.0, 0.0]]], &dev).unwrap();
+        // On the robot's dims candidate 1 is nearer (2 < 9); with the padding it is not.
+        assert_eq!(
+            candidate_sq_sums(&cands, &target, 2, 2).unwrap(),
+            vec![vec![9.0, 2.0]]
+        );
+        assert_eq!(
+            candidate_sq_sums(&cands, &target, 2, 3).unwrap(),
+            vec![vec![109.0, 2.0]]
+        );
+        let sq_err = Tensor::new(&[[[9f32, 16.0, 100.0]], [[1.0, 0.0, 0.0]]], &dev).unwrap();
+        let l = |d: Distance| d.loss(&sq_err, 2).unwrap().to_scalar::<f32>().unwrap();
+        assert_eq!(l(Distance::MseTrueDims), (9.0 + 16.0 + 1.0) / 4.0);
+        assert_eq!(l(Distance::MseAllDims), (9.0 + 16.0 + 100.0 + 1.0) / 6.0);
+        // Per example: sqrt(9 + 16) = 5 and sqrt(1) = 1.
+        assert_eq!(l(Distance::Euclidean), 3.0);
     }
 
     #[test]

@@ -106,7 +106,7 @@ pub fn run(
         if opts.log_every > 0 && (tr.step % opts.log_every == 0 || tr.step == total) {
             let line = serde_json::json!({
                 "step": s.step, "loss": s.loss, "loss_smoothed": ema_loss, "lr": s.lr,
-                "grad_norm": s.grad_norm, "steps_per_s": rate,
+                "grad_norm": s.grad_norm, "kept": s.kept, "steps_per_s": rate,
                 "elapsed_s": t0.elapsed().as_secs_f64(),
             });
             writeln!(log, "{line}")?;
@@ -123,6 +123,17 @@ pub fn run(
         steps_per_s: (tr.step - start_step) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
         step: tr.step,
     })
+}
+
+/// The robot's action dims: the length of the checkpoint's action statistics (the model's
+/// remaining dims are zero padding).
+pub fn robot_action_dims(enc: &super::sample::SampleEncoder) -> Result<usize> {
+    let a = &enc.stats.actions;
+    a.q01
+        .as_ref()
+        .or(a.mean.as_ref())
+        .map(|v| v.len())
+        .context("the action norm stats have neither q01 nor mean")
 }
 
 /// The frames of a dataset as samples for the checkpoint in `dir`.

@@ -12,10 +12,10 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use super::loss;
+use super::loss::{self, Distance};
 use super::optim::{self, AdamW, AdamWConfig, Ema};
 use super::sample::Sample;
-use crate::checkpoint::Checkpoint;
+use crate::checkpoint::{Checkpoint, Detected, TensorTable};
 use crate::model::attention::{LayerKv, PrefixCache};
 use crate::model::names::{expected_tensors, Part};
 use crate::model::pi05::JointInputs;
@@ -35,8 +35,16 @@ pub struct TrainConfig {
     pub objective: Objective,
     /// Candidates per sample (1: plain L2 regression).
     pub m: usize,
-    /// RS-IMLE rejection radius (Euclidean, normalised action space).
+    /// RS-IMLE rejection radius: a Euclidean norm over the elements the distance reads, in the
+    /// normalised action space. A sample with every candidate inside it is dropped.
     pub epsilon: Option<f32>,
+    /// How candidates are compared to the target, and so the loss of the winner.
+    #[serde(default)]
+    pub distance: Distance,
+    /// The robot's own action dims (the rest of the model's `action_dim` is zero padding);
+    /// `None`: all of them.
+    #[serde(default)]
+    pub action_dims: Option<usize>,
     pub output: CimleOutput,
     pub steps: u64,
     pub batch_size: usize,
@@ -56,6 +64,8 @@ impl Default for TrainConfig {
             objective: Objective::Cimle,
             m: 2,
             epsilon: None,
+            distance: Distance::MseTrueDims,
+            action_dims: None,
             output: CimleOutput::Residual,
             steps: 1000,
             batch_size: 32,
@@ -78,6 +88,25 @@ pub struct StepStats {
     pub loss: f32,
     pub lr: f64,
     pub grad_norm: f64,
+    /// Samples of the batch that were trained on (fewer when epsilon dropped some; at 0 the
+    /// step updates nothing).
+    pub kept: usize,
+}
+
+/// What one cIMLE step computed, for the loss and for checking it against the authors' code.
+pub struct CimleStep {
+    /// Every candidate `[B*m, H, D]` (rows `i*m + j`), without gradient; `None` when m = 1 and
+    /// no epsilon, where the one candidate is the winner and is not generated twice.
+    pub candidates: Option<Tensor>,
+    /// `[B][m]` distances in the units of `TrainConfig::distance` (empty with no candidates).
+    pub dists: Vec<Vec<f32>>,
+    /// The chosen candidate of each sample; `None`: dropped (all candidates inside epsilon).
+    pub winners: Vec<Option<usize>>,
+    /// `(G(prefix, z_win) - target)^2` per element, `[B, H, D]`, with gradient (dropped
+    /// samples' rows hold candidate 0 and are left out of the loss).
+    pub sq_err: Tensor,
+    /// The loss over the kept samples; `None` when every sample was dropped.
+    pub loss: Option<Tensor>,
 }
 
 pub struct Trainer {
@@ -155,18 +184,59 @@ impl Trainer {
         tc: TrainConfig,
         dev: &Device,
     ) -> Result<Self> {
+        let head_ck = Checkpoint::open(head_file, cfg, Some(Part::Head))?;
+        let bb_ck = Checkpoint::open(backbone_file, cfg, Some(Part::Backbone))?;
+        Self::from_checkpoints(cfg, &bb_ck, &head_ck, tc, dev)
+    }
+
+    /// A trainer on a checkpoint folder as `checkpoint::detect` recognised it (any format the
+    /// engine serves: the authors' LeRobot fork, openpi conversions, ...), opened the way
+    /// `engine::load_model` opens it: the detected weight set and LoRA merge, and the cimle
+    /// head's own file when the config names one (else the main expert). `tc.action_dims`
+    /// defaults to the robot's action size the folder records.
+    pub fn from_detected(d: &Detected, mut tc: TrainConfig, dev: &Device) -> Result<Self> {
+        let ck = &d.config;
+        let cfg = ck.model.resolve()?;
+        let table = TensorTable::open(&d.dir.join(&ck.weights), ck.weight_set, ck.lora)?;
+        let main = Checkpoint::from_table(table, &cfg, None)?;
+        if tc.action_dims.is_none() {
+            tc.action_dims = ck.robot_layout.as_ref().map(|l| l.action_dim);
+        }
+        match ck.heads.cimle.as_ref().and_then(|c| c.weights.as_deref()) {
+            Some(f) => {
+                let head_ck = Checkpoint::open(&d.dir.join(f), &cfg, Some(Part::Head))?;
+                Self::from_checkpoints(&cfg, &main, &head_ck, tc, dev)
+            }
+            None => Self::from_checkpoints(&cfg, &main, &main, tc, dev),
+        }
+    }
+
+    /// The backbone from `bb_ck` and the head's initial weights from `head_ck` (both checked).
+    pub fn from_checkpoints(
+        cfg: &Pi05Config,
+        bb_ck: &Checkpoint,
+        head_ck: &Checkpoint,
+        tc: TrainConfig,
+        dev: &Device,
+    ) -> Result<Self> {
         if tc.m == 0 {
             bail!("--m must be at least 1");
         }
         if tc.batch_size == 0 {
             bail!("batch size must be positive");
         }
-        let head_ck = Checkpoint::open(head_file, cfg, Some(Part::Head))?;
+        if let Some(a) = tc.action_dims {
+            if a == 0 || a > cfg.action_dim {
+                bail!(
+                    "the robot's {a} action dims do not fit the model's {}",
+                    cfg.action_dim
+                );
+            }
+        }
         let hvb = head_ck.var_builder(DType::F32, dev);
         let head_map = varmap_from(&part_names(cfg, Part::Head), |n, s| Ok(hvb.get(s, n)?))?;
         let expert = ActionExpert::new(cfg, VarBuilder::from_varmap(&head_map, DType::F32, dev))?;
         let mut vars = sorted_vars(&head_map);
-        let bb_ck = Checkpoint::open(backbone_file, cfg, Some(Part::Backbone))?;
         let backbone = if tc.train_backbone {
             let bvb = bb_ck.var_builder(DType::F32, dev);
             let map = varmap_from(&part_names(cfg, Part::Backbone), |n, s| Ok(bvb.get(s, n)?))?;
@@ -270,39 +340,97 @@ impl Trainer {
         Ok(detach_cache(&out.cache))
     }
 
-    /// The generator `G(prefix, z)` for `rows_per_obs` noise rows per observation.
+    /// The generator `G(prefix, z)` for `rows_per_obs` noise rows per observation, read by
+    /// `CimleOutput::apply` (the rule the engine serves with).
     pub fn generate(&self, cache: &PrefixCache, z: &Tensor, rows_per_obs: usize) -> Result<Tensor> {
         let ctx = self.expert.suffix_context(cache, rows_per_obs)?;
         let v = self
             .expert
             .velocity(&ctx, z, &self.expert.condition(&[1.0])?)?;
-        Ok(loss::generator_output(z, v, self.tc.output)?)
+        Ok(self.tc.output.apply(z, v)?)
     }
 
-    /// The cIMLE loss of a batch (Algorithm 1, steps 1-4); also returns the winners.
-    pub fn cimle_loss(&self, batch: &[&Sample], rng: &mut StdRng) -> Result<(Tensor, Vec<usize>)> {
-        let (b, h, d) = (batch.len(), self.cfg.action_horizon, self.cfg.action_dim);
+    /// The robot's action dims (the model's when not set).
+    pub fn action_dims(&self) -> usize {
+        self.tc.action_dims.unwrap_or(self.cfg.action_dim)
+    }
+
+    /// Algorithm 1, steps 2-4, on a computed prefix: candidates from the noise `z` `[B*m, H, D]`
+    /// (rows `i*m + j`) in one pass without gradient, distances, assignment (with epsilon's
+    /// rejection), the winners recomputed with gradient, and the loss.
+    pub fn cimle_step(
+        &self,
+        cache: &PrefixCache,
+        target: &Tensor,
+        z: &Tensor,
+    ) -> Result<CimleStep> {
+        let (b, h, d) = target.dims3()?;
         let m = self.tc.m;
-        let target = self.targets(batch)?;
-        let cache = self.prefix(batch)?;
-        let z = self.normals(rng, (b * m, h, d))?;
-        let (z_win, winners) = if m == 1 {
-            (z, vec![0; b])
+        let dist = self.tc.distance;
+        let dims = dist.dims(self.action_dims(), d);
+        let (candidates, dists, winners, z_win) = if m == 1 && self.tc.epsilon.is_none() {
+            (None, Vec::new(), vec![Some(0); b], z.clone())
         } else {
             // All b*m candidates in one pass against the shared cache; only the choice is kept.
-            let cands = self.generate(&cache, &z, m)?.detach();
-            let dist = loss::candidate_distances(&cands, &target, m)?;
-            let w = loss::assign_nearest(&dist, self.tc.epsilon);
+            let cands = self.generate(cache, z, m)?.detach();
+            let sq = loss::candidate_sq_sums(&cands, target, m, dims)?;
+            let w = loss::assign_nearest(&sq, self.tc.epsilon);
+            let dists = sq
+                .iter()
+                .map(|r| r.iter().map(|&x| dist.from_sq_sum(x, h * dims)).collect())
+                .collect();
             let idx: Vec<u32> = w
                 .iter()
                 .enumerate()
-                .map(|(i, &j)| (i * m + j) as u32)
+                .map(|(i, j)| (i * m + j.unwrap_or(0)) as u32)
                 .collect();
             let idx = Tensor::from_vec(idx, b, &self.dev)?;
-            (z.index_select(&idx, 0)?, w)
+            (Some(cands), dists, w, z.index_select(&idx, 0)?)
         };
-        let pred = self.generate(&cache, &z_win, 1)?;
-        Ok((loss::mse(&pred, &target)?, winners))
+        let pred = self.generate(cache, &z_win, 1)?;
+        let sq_err = (pred - target)?.sqr()?;
+        let kept: Vec<u32> = (0..b as u32)
+            .filter(|&i| winners[i as usize].is_some())
+            .collect();
+        let loss = match kept.len() {
+            0 => None,
+            n if n == b => Some(dist.loss(&sq_err, self.action_dims())?),
+            n => {
+                let idx = Tensor::from_vec(kept, n, &self.dev)?;
+                Some(dist.loss(&sq_err.index_select(&idx, 0)?, self.action_dims())?)
+            }
+        };
+        Ok(CimleStep {
+            candidates,
+            dists,
+            winners,
+            sq_err,
+            loss,
+        })
+    }
+
+    /// The cIMLE loss of a batch (Algorithm 1, steps 1-4) with the noise drawn from `rng`.
+    pub fn cimle_batch(&self, batch: &[&Sample], rng: &mut StdRng) -> Result<CimleStep> {
+        let (b, h, d) = (batch.len(), self.cfg.action_horizon, self.cfg.action_dim);
+        let target = self.targets(batch)?;
+        let cache = self.prefix(batch)?;
+        let z = self.normals(rng, (b * self.tc.m, h, d))?;
+        self.cimle_step(&cache, &target, &z)
+    }
+
+    /// The cIMLE loss of a batch and the winners (`None`: dropped by epsilon); the loss is 0
+    /// without gradient when every sample was dropped.
+    pub fn cimle_loss(
+        &self,
+        batch: &[&Sample],
+        rng: &mut StdRng,
+    ) -> Result<(Tensor, Vec<Option<usize>>)> {
+        let s = self.cimle_batch(batch, rng)?;
+        let l = match s.loss {
+            Some(l) => l,
+            None => Tensor::new(0f32, &self.dev)?,
+        };
+        Ok((l, s.winners))
     }
 
     /// The flow-matching loss of a batch (through the joint pass when the backbone trains).
@@ -376,9 +504,27 @@ impl Trainer {
         let batch: Vec<&Sample> = (0..self.tc.batch_size)
             .map(|_| &data[rng.random_range(0..data.len())])
             .collect();
-        let loss = match self.tc.objective {
-            Objective::Cimle => self.cimle_loss(&batch, &mut rng)?.0,
-            Objective::Flow => self.flow_loss(&batch, &mut rng)?,
+        let (loss, kept) = match self.tc.objective {
+            Objective::Cimle => {
+                let s = self.cimle_batch(&batch, &mut rng)?;
+                let kept = s.winners.iter().flatten().count();
+                (s.loss, kept)
+            }
+            Objective::Flow => (Some(self.flow_loss(&batch, &mut rng)?), batch.len()),
+        };
+        let tc = &self.tc;
+        let lr = optim::lr_at(self.step, tc.lr, tc.warmup, tc.steps, tc.final_lr_frac);
+        let Some(loss) = loss else {
+            // Epsilon dropped every sample: nothing to learn from, but the step (and so the
+            // schedule and the next step's RNG) advances as in an uninterrupted run.
+            self.step += 1;
+            return Ok(StepStats {
+                step: self.step,
+                loss: 0.0,
+                lr,
+                grad_norm: 0.0,
+                kept: 0,
+            });
         };
         let loss_v = loss.to_scalar::<f32>()?;
         if !loss_v.is_finite() {
@@ -386,10 +532,8 @@ impl Trainer {
         }
         let grads = loss.backward()?;
         let norm = optim::grad_norm(&grads, self.opt.vars())?;
-        let tc = &self.tc;
-        let lr = optim::lr_at(self.step, tc.lr, tc.warmup, tc.steps, tc.final_lr_frac);
-        self.opt
-            .step(&grads, lr, optim::clip_scale(norm, tc.clip))?;
+        let clip = optim::clip_scale(norm, self.tc.clip);
+        self.opt.step(&grads, lr, clip)?;
         if let Some(e) = &mut self.ema {
             e.update(self.opt.vars())?;
         }
@@ -399,6 +543,7 @@ impl Trainer {
             loss: loss_v,
             lr,
             grad_norm: norm,
+            kept,
         })
     }
 
