@@ -9,7 +9,7 @@ use imle_vla::checkpoint::Checkpoint;
 use imle_vla::engine::{Engine, EngineOptions, InferParams, NoiseSource};
 use imle_vla::model::names::{expected_tensors, Part};
 use imle_vla::model::pi05::JointInputs;
-use imle_vla::model::Pi05Config;
+use imle_vla::model::{CimleOutput, Pi05Config};
 use imle_vla::train::lerobot::{Dataset, ImageStorage};
 use imle_vla::train::mini;
 use imle_vla::train::sample::Sample;
@@ -49,6 +49,8 @@ fn snapshot(tr: &Trainer) -> HashMap<String, Vec<f32>> {
 fn m1_loss_is_plain_mse_of_the_generator() {
     let tmp = tempfile::tempdir().unwrap();
     let (ck, samples) = setup(tmp.path());
+    // The default output is the authors' `direct`: the expert's output at t = 1 as it is.
+    assert_eq!(TrainConfig::default().output, CimleOutput::Direct);
     let tr = trainer(
         &ck,
         TrainConfig {
@@ -62,7 +64,7 @@ fn m1_loss_is_plain_mse_of_the_generator() {
         .unwrap();
     assert_eq!(winners, vec![Some(0); 4]);
 
-    // The same noise, through the expert by hand: mean((z - v(z, 1) - a)^2).
+    // The same noise, through the expert by hand: mean((v(z, 1) - a)^2).
     let cfg = mini::mini_config();
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
     let mut rng = StdRng::seed_from_u64(9);
@@ -77,12 +79,7 @@ fn m1_loss_is_plain_mse_of_the_generator() {
         .velocity(&ctx, &z, &tr.expert().condition(&[1.0]).unwrap())
         .unwrap();
     let a: Vec<f32> = batch.iter().flat_map(|s| s.actions.clone()).collect();
-    let pred = (z - v)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let pred = v.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let want = pred
         .iter()
         .zip(&a)
@@ -420,6 +417,8 @@ fn a_trained_head_file_serves_as_the_cimle_head() {
             batch_size: 4,
             lr: 1e-2,
             warmup: 0,
+            // The mode the miniature checkpoint's config.json serves its cimle head with.
+            output: mini::CIMLE_OUTPUT,
             ..Default::default()
         },
     );
@@ -427,7 +426,11 @@ fn a_trained_head_file_serves_as_the_cimle_head() {
         tr.train_step(&samples).unwrap();
     }
     let head = tmp.path().join("head.safetensors");
-    candle_core::safetensors::save(&tr.head_tensors(), &head).unwrap();
+    imle_vla::train::run::save_head(&tr, &head).unwrap();
+    assert_eq!(
+        imle_vla::train::run::head_output(&head).unwrap(),
+        Some(mini::CIMLE_OUTPUT)
+    );
     Checkpoint::open(&head, &mini::mini_config(), Some(Part::Head)).unwrap();
     let run = |cimle: Option<PathBuf>| {
         let e = Engine::load(
@@ -521,7 +524,7 @@ fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
 #[test]
 fn the_cimle_step_matches_the_authors_lerobot_fork() {
     use imle_vla::checkpoint::{self, DetectOptions, WeightSet};
-    use imle_vla::model::{CimleOutput, PrefixInputs};
+    use imle_vla::model::PrefixInputs;
     use imle_vla::train::loss::Distance;
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pi05-imle-tiny");
     let dev = Device::Cpu;
@@ -724,4 +727,74 @@ fn epsilon_drops_samples_whose_candidates_are_all_inside_it() {
     let s = tr.train_step(&samples).unwrap();
     assert_eq!(s.kept, 4);
     assert!(snapshot(&tr) != before);
+}
+
+/// A run writes its head in the authors' `direct` convention by default and says so in the
+/// file; `residual` is recorded as residual; a flow head records no cimle output. The miniature's
+/// config, training and evaluation all use `mini::CIMLE_OUTPUT`, which is what the built-in
+/// model was trained with (residual).
+#[test]
+fn trained_heads_record_their_output_mode() {
+    use imle_vla::train::run::{self, RunOptions, HEAD_FILE};
+    use imle_vla::train::Objective;
+    let tmp = tempfile::tempdir().unwrap();
+    let (ck, samples) = setup(tmp.path());
+    let w = ck.join("model.safetensors");
+    let train = |name: &str, tc: TrainConfig| {
+        let out = tmp.path().join(name);
+        run::run(
+            &mini::mini_config(),
+            TrainConfig {
+                steps: 1,
+                batch_size: 2,
+                ..tc
+            },
+            &samples,
+            &RunOptions {
+                out: out.clone(),
+                backbone_file: w.clone(),
+                head_init: w.clone(),
+                save_every: 0,
+                log_every: 1,
+                resume: false,
+                progress: false,
+            },
+        )
+        .unwrap();
+        let head = out.join(HEAD_FILE);
+        // Still a plain head file for the loader.
+        Checkpoint::open(&head, &mini::mini_config(), Some(Part::Head)).unwrap();
+        (
+            run::head_output(&head).unwrap(),
+            run::file_metadata(&head).unwrap(),
+        )
+    };
+    let (o, meta) = train("direct", TrainConfig::default());
+    assert_eq!(o, Some(CimleOutput::Direct));
+    assert_eq!(meta["imle_vla.objective"], "cimle");
+    assert_eq!(meta["imle_vla.distance"], "mse-true-dims");
+    let (o, _) = train(
+        "residual",
+        TrainConfig {
+            output: CimleOutput::Residual,
+            ..Default::default()
+        },
+    );
+    assert_eq!(o, Some(CimleOutput::Residual));
+    let (o, meta) = train(
+        "flow",
+        TrainConfig {
+            objective: Objective::Flow,
+            ..Default::default()
+        },
+    );
+    assert_eq!((o, meta["imle_vla.objective"].as_str()), (None, "flow"));
+
+    // The miniature: config.json, and the built-in model shipped from it, say residual.
+    assert_eq!(mini::CIMLE_OUTPUT, CimleOutput::Residual);
+    let cfg = imle_vla::engine::CheckpointConfig::load(&ck).unwrap();
+    assert_eq!(cfg.heads.cimle.unwrap().output, mini::CIMLE_OUTPUT);
+    let builtin =
+        imle_vla::engine::CheckpointConfig::load(&imle_vla::engine::default_model_dir()).unwrap();
+    assert_eq!(builtin.heads.cimle.unwrap().output, mini::CIMLE_OUTPUT);
 }

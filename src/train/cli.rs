@@ -60,8 +60,9 @@ pub struct TrainArgs {
     /// Train the VLM backbone too (flow objective only; cIMLE freezes it as the paper does).
     #[arg(long)]
     pub train_backbone: bool,
-    /// How the cimle generator's output is read.
-    #[arg(long, value_enum, default_value = "residual")]
+    /// How the cimle generator's output is read: `direct` (the expert's output at t = 1, the
+    /// IMLE-VLA authors' convention) or `residual` (`z - v(z, 1)`). Recorded in head.safetensors.
+    #[arg(long, value_enum, default_value = "direct")]
     pub output: OutputArg,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,

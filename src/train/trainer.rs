@@ -66,7 +66,8 @@ impl Default for TrainConfig {
             epsilon: None,
             distance: Distance::MseTrueDims,
             action_dims: None,
-            output: CimleOutput::Residual,
+            // The authors' convention, so a trained head serves as their checkpoints do.
+            output: CimleOutput::Direct,
             steps: 1000,
             batch_size: 32,
             lr: 1e-4,

@@ -21,6 +21,11 @@ use crate::model::config::{GemmaConfig, Pi05Config, SiglipConfig};
 use crate::preprocess::norm_stats::{NormStats, Stats};
 use crate::preprocess::tokenizer::build_demo_tokenizer;
 
+/// How the miniature's cimle heads are read. The built-in model (assets/default-model) was trained
+/// residual; `reproduce` trains, evaluates and records its heads with this one constant so the
+/// three never disagree (changing it means retraining the built-in model).
+pub const CIMLE_OUTPUT: crate::model::CimleOutput = crate::model::CimleOutput::Residual;
+
 /// A pi0.5 with every part, small enough to train on two CPU cores in minutes.
 pub fn mini_config() -> Pi05Config {
     Pi05Config {
@@ -151,11 +156,11 @@ pub fn write_config(dir: &Path, flow: Option<&str>, cimle: Option<&str>) -> Resu
                 max_steps: 50,
                 weights: flow.map(String::from),
             }),
-            // The output rule the miniature's heads are trained with (`reproduce` trains and
-            // evaluates them as residual heads); recorded so serving reads them the same way.
+            // The output rule the miniature's heads are trained and evaluated with, recorded so
+            // serving reads them the same way.
             cimle: Some(CimleHeadConfig {
                 weights: cimle.map(String::from),
-                output: crate::model::CimleOutput::Residual,
+                output: CIMLE_OUTPUT,
             }),
         },
         default_head: Some("cimle".into()),

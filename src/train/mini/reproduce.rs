@@ -13,7 +13,7 @@ use super::eval::{self, ClosedLoop, SampleMetrics};
 use super::{init_checkpoint, make_dataset, mini_config, plot, task, write_config};
 use crate::checkpoint::Checkpoint;
 use crate::model::names::Part;
-use crate::model::{ActionHead, CimleHead, CimleOutput, FlowHead};
+use crate::model::{ActionHead, CimleHead, FlowHead};
 use crate::train::run::{self, RunOptions, HEAD_FILE, MODEL_FILE};
 use crate::train::trainer::{Objective, TrainConfig};
 
@@ -143,6 +143,7 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
             warmup: 50,
             final_lr_frac: 0.05,
             seed: 100 + i as u64,
+            output: super::CIMLE_OUTPUT,
             ..Default::default()
         };
         let out = o.work.join("heads").join(name);
@@ -204,7 +205,9 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
         let head: Box<dyn ActionHead> = if is_flow {
             Box::new(FlowHead::new("flow", expert, 10, 50)?)
         } else {
-            Box::new(CimleHead::new("cimle", expert, CimleOutput::Residual)?)
+            // Read as the head file says it was trained (the miniature's mode).
+            let output = run::head_output(&head_path)?.unwrap_or(super::CIMLE_OUTPUT);
+            Box::new(CimleHead::new("cimle", expert, output)?)
         };
         let mut all = Vec::new();
         for (k, st) in starts.iter().enumerate() {
