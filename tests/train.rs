@@ -773,6 +773,7 @@ fn trained_heads_record_their_output_mode() {
     assert_eq!(o, Some(CimleOutput::Direct));
     assert_eq!(meta["imle_vla.objective"], "cimle");
     assert_eq!(meta["imle_vla.distance"], "mse-true-dims");
+    assert_eq!(meta["imle_vla.weights"], "live");
     let (o, _) = train(
         "residual",
         TrainConfig {
@@ -797,4 +798,40 @@ fn trained_heads_record_their_output_mode() {
     let builtin =
         imle_vla::engine::CheckpointConfig::load(&imle_vla::engine::default_model_dir()).unwrap();
     assert_eq!(builtin.heads.cimle.unwrap().output, mini::CIMLE_OUTPUT);
+}
+
+/// With EMA on, the published head (what head.safetensors holds and serving reads) is the EMA of
+/// the live weights: after one step with decay 0.5 it is exactly halfway between the initial and
+/// the live weights (1e-6: one f32 multiply-add of values of order 1), and differs from both.
+#[test]
+fn the_published_head_is_the_ema_of_the_live_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ck, samples) = setup(tmp.path());
+    let mut tr = trainer(
+        &ck,
+        TrainConfig {
+            batch_size: 4,
+            lr: 1e-2,
+            warmup: 0,
+            ema: Some(0.5),
+            ..Default::default()
+        },
+    );
+    let init = snapshot(&tr);
+    tr.train_step(&samples).unwrap();
+    let live = snapshot(&tr);
+    let published = tr.head_tensors();
+    let mut moved = 0;
+    for (n, t) in &published {
+        let p = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for ((a, b), c) in init[n].iter().zip(&live[n]).zip(&p) {
+            let want = 0.5 * a + 0.5 * b;
+            assert!((c - want).abs() <= 1e-6, "{n}: {c} vs {want}");
+            moved += usize::from(a != b);
+        }
+    }
+    assert!(
+        moved > 0,
+        "the step moved nothing, so the check proved nothing"
+    );
 }

@@ -6,6 +6,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 
 use super::loss::Distance;
+use super::recipe::{self, Overrides, Recipe};
 use super::run::{self, RunOptions, MODEL_FILE};
 use super::trainer::{Objective, TrainConfig};
 use crate::engine::CheckpointConfig;
@@ -26,9 +27,14 @@ pub struct TrainArgs {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value = "cimle")]
     pub objective: Objective,
-    /// Candidates per sample (1 = plain L2 regression).
-    #[arg(long, default_value_t = 2)]
-    pub m: usize,
+    /// The IMLE-VLA authors' recipe: lr, weight decay, EMA, m and batch as they trained
+    /// (libero: 1.25e-5, 1e-2, 0.999, 2, 140, 10k steps; droid: 1.75e-5, 1e-2, 0.99, 2, 96);
+    /// the checkpoint's horizon must be the recipe's chunk (50 / 16). Explicit flags win.
+    #[arg(long, value_enum)]
+    pub recipe: Option<Recipe>,
+    /// Candidates per sample (1 = plain L2 regression) [default: 2].
+    #[arg(long)]
+    pub m: Option<usize>,
     /// Reject candidates closer than this (a Euclidean norm over the elements --distance reads,
     /// normalised space) before assignment; a sample with none left is dropped from the step.
     #[arg(long)]
@@ -41,20 +47,25 @@ pub struct TrainArgs {
     /// i.e. its flow head).
     #[arg(long)]
     pub init_head: Option<PathBuf>,
-    #[arg(long, default_value_t = 1000)]
-    pub steps: u64,
-    #[arg(long, default_value_t = 32)]
-    pub batch_size: usize,
-    #[arg(long, default_value_t = 1e-4)]
-    pub lr: f64,
+    /// [default: 1000]
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// [default: 32]
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Peak learning rate (warm-up, then cosine to a tenth) [default: 1e-4].
+    #[arg(long)]
+    pub lr: Option<f64>,
     #[arg(long, default_value_t = 100)]
     pub warmup: u64,
-    #[arg(long, default_value_t = 1e-6)]
-    pub weight_decay: f64,
+    /// AdamW's decoupled weight decay [default: 1e-6].
+    #[arg(long)]
+    pub weight_decay: Option<f64>,
     /// Global gradient-norm clip (0: off).
     #[arg(long, default_value_t = 1.0)]
     pub clip: f64,
-    /// EMA decay of the published weights (e.g. 0.999).
+    /// EMA decay of the head weights (e.g. 0.999): head.safetensors then holds the EMA (what is
+    /// served); the live weights are in state/live.safetensors.
     #[arg(long)]
     pub ema: Option<f64>,
     /// Train the VLM backbone too (flow objective only; cIMLE freezes it as the paper does).
@@ -100,34 +111,39 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let ck = CheckpointConfig::load(&a.checkpoint)?;
     let cfg = ck.model.resolve()?;
     let weights = a.checkpoint.join(&ck.weights);
+    let base = TrainConfig {
+        objective: a.objective,
+        epsilon: a.epsilon,
+        distance: a.distance,
+        output: match a.output {
+            OutputArg::Residual => CimleOutput::Residual,
+            OutputArg::Direct => CimleOutput::Direct,
+        },
+        warmup: a.warmup,
+        final_lr_frac: 0.1,
+        clip: a.clip,
+        train_backbone: a.train_backbone,
+        seed: a.seed,
+        ..Default::default()
+    };
+    let over = Overrides {
+        lr: a.lr,
+        weight_decay: a.weight_decay,
+        ema: a.ema,
+        m: a.m,
+        batch_size: a.batch_size,
+        steps: a.steps,
+    };
+    // Before the (slow) dataset load, so a recipe that does not fit fails at once.
+    let mut tc = recipe::apply(base, a.recipe, &over, cfg.action_horizon)?;
     let (enc, samples) = run::load_samples(&a.checkpoint, &a.dataset, &a.cameras)?;
     eprintln!(
         "{} training frames from {}",
         samples.len(),
         a.dataset.display()
     );
-    let tc = TrainConfig {
-        objective: a.objective,
-        m: a.m,
-        epsilon: a.epsilon,
-        distance: a.distance,
-        // The robot's dims are those the action stats describe; the rest is padding.
-        action_dims: Some(run::robot_action_dims(&enc)?),
-        output: match a.output {
-            OutputArg::Residual => CimleOutput::Residual,
-            OutputArg::Direct => CimleOutput::Direct,
-        },
-        steps: a.steps,
-        batch_size: a.batch_size,
-        lr: a.lr,
-        warmup: a.warmup,
-        final_lr_frac: 0.1,
-        weight_decay: a.weight_decay,
-        clip: a.clip,
-        ema: a.ema,
-        train_backbone: a.train_backbone,
-        seed: a.seed,
-    };
+    // The robot's dims are those the action stats describe; the rest is padding.
+    tc.action_dims = Some(run::robot_action_dims(&enc)?);
     let s = run::run(
         &cfg,
         tc,

@@ -6,6 +6,7 @@ pub mod lerobot;
 pub mod loss;
 pub mod mini;
 pub mod optim;
+pub mod recipe;
 pub mod run;
 pub mod sample;
 pub mod trainer;

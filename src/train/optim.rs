@@ -199,6 +199,24 @@ mod tests {
     }
 
     #[test]
+    fn ema_update_is_decay_times_shadow_plus_the_rest_times_the_weights() {
+        let dev = Device::Cpu;
+        let w = Var::from_tensor(&Tensor::new(&[1f32, 2.0], &dev).unwrap()).unwrap();
+        let vars = vec![("w".to_string(), w.clone())];
+        // Decay 0.75 and dyadic values: every product and sum is exact in f32.
+        let mut e = Ema::new(&vars, 0.75).unwrap();
+        w.set(&Tensor::new(&[3f32, -2.0], &dev).unwrap()).unwrap();
+        e.update(&vars).unwrap();
+        // 0.75 * 1 + 0.25 * 3, 0.75 * 2 + 0.25 * -2
+        assert_eq!(e.shadow[0].to_vec1::<f32>().unwrap(), vec![1.5, 1.0]);
+        e.update(&vars).unwrap();
+        // 0.75 * 1.5 + 0.25 * 3, 0.75 * 1 + 0.25 * -2
+        assert_eq!(e.shadow[0].to_vec1::<f32>().unwrap(), vec![1.875, 0.25]);
+        // The live weights are not touched.
+        assert_eq!(w.as_tensor().to_vec1::<f32>().unwrap(), vec![3.0, -2.0]);
+    }
+
+    #[test]
     fn adamw_first_step_moves_by_lr_against_gradient_sign() {
         let dev = Device::Cpu;
         let w = Var::from_tensor(&Tensor::new(&[1f32, -1.0], &dev).unwrap()).unwrap();

@@ -55,6 +55,14 @@ pub fn save_head(tr: &Trainer, path: &Path) -> Result<()> {
         }
         .to_string(),
     )]);
+    // Which weights the file holds: the EMA is what a run publishes when it keeps one.
+    meta.insert(
+        "imle_vla.weights".into(),
+        match tr.tc.ema {
+            Some(d) => format!("ema {d}"),
+            None => "live".into(),
+        },
+    );
     if tr.tc.objective == Objective::Cimle {
         meta.insert(
             META_CIMLE_OUTPUT.to_string(),
