@@ -835,3 +835,113 @@ fn the_published_head_is_the_ema_of_the_live_weights() {
         "the step moved nothing, so the check proved nothing"
     );
 }
+
+/// Rewrite the camera feature of the dataset at `dir` in its info.json.
+fn set_camera_feature(dir: &Path, shape: serde_json::Value, names: serde_json::Value) {
+    let p = dir.join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let f = &mut info["features"][mini::task::CAMERA_KEY];
+    f["shape"] = shape;
+    f["names"] = names;
+    std::fs::write(&p, serde_json::to_string_pretty(&info).unwrap()).unwrap();
+}
+
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().flatten() {
+        let t = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_tree(&e.path(), &t);
+        } else {
+            std::fs::copy(e.path(), t).unwrap();
+        }
+    }
+}
+
+/// A dataset declaring its camera channel-first (`[3, H, W]`, names `[channels, height, width]`,
+/// as many hub datasets do) reads to the same frames and trains to the same loss, step for step
+/// (exactly: the same data through the same code), as its channel-last twin. With ffmpeg the
+/// cameras are videos, where the frame size comes from the declared layout (reading `shape[0..1]`
+/// as H, W decoded a channel-first video at 3x32: garbage); without it PNGs, which carry their own
+/// size and are checked against the declaration (so without ffmpeg the twins' equality holds by
+/// construction and the refusals are what is tested). Layouts that contradict the images or cannot
+/// be told apart are refused, naming the feature.
+#[test]
+fn a_channel_first_dataset_trains_like_its_channel_last_twin() {
+    let tmp = tempfile::tempdir().unwrap();
+    let last = tmp.path().join("last");
+    let storage = if ffmpeg_installed() {
+        ImageStorage::Video
+    } else {
+        eprintln!("ffmpeg is not installed: the twins store PNGs");
+        ImageStorage::Png
+    };
+    mini::make_dataset_as(&last, 3, 5, storage).unwrap();
+    let first = tmp.path().join("first");
+    copy_tree(&last, &first);
+    let s = mini::task::IMAGE_SIZE;
+    set_camera_feature(
+        &first,
+        serde_json::json!([3, s, s]),
+        serde_json::json!(["channels", "height", "width"]),
+    );
+    let ck = tmp.path().join("ck");
+    mini::init_checkpoint(&ck, &last, 2).unwrap();
+    let load = |ds: &Path| imle_vla::train::run::load_samples(&ck, ds, &[]).unwrap().1;
+    let (a, b) = (load(&last), load(&first));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!(x.images == y.images && x.actions == y.actions);
+    }
+    let tc = TrainConfig {
+        batch_size: 4,
+        lr: 1e-2,
+        warmup: 0,
+        ..Default::default()
+    };
+    let (mut ta, mut tb) = (trainer(&ck, tc.clone()), trainer(&ck, tc));
+    for _ in 0..3 {
+        let (la, lb) = (
+            ta.train_step(&a).unwrap().loss,
+            tb.train_step(&b).unwrap().loss,
+        );
+        assert_eq!(la, lb);
+    }
+
+    // Refused: names saying channel-first over a channel-last shape (32 channels), a shape that
+    // disagrees with the images, and a shape whose layout cannot be told without names.
+    let bad = tmp.path().join("bad");
+    let cases = [
+        (
+            serde_json::json!([s, s, 3]),
+            serde_json::json!(["channels", "height", "width"]),
+            "channels",
+        ),
+        (
+            serde_json::json!([3, s / 2, s]),
+            serde_json::json!(["channels", "height", "width"]),
+            "info.json's shape and names say 16x32",
+        ),
+        (
+            serde_json::json!([3, s, 3]),
+            serde_json::Value::Null,
+            "ambiguous",
+        ),
+    ];
+    for (shape, names, want) in cases {
+        // A video's stream size is not probed, so only decoded PNGs are checked against the
+        // declared size.
+        if want.contains("16x32") && storage == ImageStorage::Video {
+            continue;
+        }
+        let _ = std::fs::remove_dir_all(&bad);
+        copy_tree(&last, &bad);
+        set_camera_feature(&bad, shape.clone(), names);
+        let err = format!("{:#}", Dataset::open(&bad).unwrap_err());
+        assert!(
+            err.contains(want) && err.contains(mini::task::CAMERA_KEY),
+            "{shape}: {err}"
+        );
+    }
+}

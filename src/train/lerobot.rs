@@ -223,6 +223,80 @@ fn decode_video(path: &Path, width: u32, height: u32) -> Result<Vec<RgbImage>> {
         .collect())
 }
 
+/// The (height, width) of camera feature `key` from its `shape` and `names`. Hub datasets store
+/// both layouts: channel-last `[H, W, 3]` with names `[height, width, channels]` (what LeRobot
+/// writes) and channel-first `[3, H, W]` with names `[channels, height, width]`. Without names
+/// the layout is read off the shape when exactly one end is 3; anything else (names that do not
+/// say, or contradict the shape, or a shape like `[3, 32, 3]` without names) is refused rather
+/// than guessed: a wrong guess decodes video frames at the wrong size into garbage with no error.
+pub fn image_hw(key: &str, feature: &Value) -> Result<(u32, u32)> {
+    let shape: Vec<u64> = feature["shape"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|x| x.as_u64()).collect())
+        .unwrap_or_default();
+    let [a, b, c] = shape[..] else {
+        bail!(
+            "camera feature {key}: shape {} is not [H, W, 3] or [3, H, W]",
+            feature["shape"]
+        );
+    };
+    let names: Option<Vec<String>> = feature["names"].as_array().map(|n| {
+        n.iter()
+            .map(|x| x.as_str().unwrap_or("").to_ascii_lowercase())
+            .collect()
+    });
+    let role = |n: &str| match n {
+        "channels" | "channel" | "c" | "rgb" => Some('c'),
+        "height" | "h" => Some('h'),
+        "width" | "w" => Some('w'),
+        _ => None,
+    };
+    let roles: Option<Vec<Option<char>>> =
+        names.as_ref().map(|n| n.iter().map(|x| role(x)).collect());
+    let channel_first = match roles.as_deref() {
+        Some([Some('c'), Some('h'), Some('w')]) => true,
+        Some([Some('h'), Some('w'), Some('c')]) => false,
+        Some(_) => bail!(
+            "camera feature {key}: names {} are neither [height, width, channels] nor [channels, \
+             height, width]; fix meta/info.json",
+            feature["names"]
+        ),
+        None => match (a == 3, c == 3) {
+            (true, false) => true,
+            (false, true) => false,
+            _ => bail!(
+                "camera feature {key}: shape {:?} without names is ambiguous (which dim holds the \
+                 3 channels?); add \"names\": [\"height\", \"width\", \"channels\"] or \
+                 [\"channels\", \"height\", \"width\"] to meta/info.json",
+                shape
+            ),
+        },
+    };
+    let (ch, h, w) = if channel_first { (a, b, c) } else { (c, a, b) };
+    if ch != 3 {
+        bail!(
+            "camera feature {key}: shape {shape:?} with names {} has {ch} channels; only RGB (3) \
+             is read",
+            feature["names"]
+        );
+    }
+    // Video features also carry the stream's size (`info.video.height/width`): a disagreement
+    // means the shape or names are wrong.
+    let vinfo = &feature["info"];
+    if let (Some(vh), Some(vw)) = (
+        vinfo["video.height"].as_u64(),
+        vinfo["video.width"].as_u64(),
+    ) {
+        if (vh, vw) != (h, w) {
+            bail!(
+                "camera feature {key}: shape {shape:?} and names say {h}x{w}, but its video info \
+                 says {vh}x{vw}"
+            );
+        }
+    }
+    Ok((h as u32, w as u32))
+}
+
 fn fmt_path(template: &str, key: &str, chunk: i64, file: i64) -> String {
     template
         .replace("{video_key}", key)
@@ -254,11 +328,7 @@ fn read_videos(
             let eps = ints(column(&b, "episode_index", &path)?)?;
             let lens = ints(column(&b, "length", &path)?)?;
             for key in keys {
-                let shape = &info["features"][key]["shape"];
-                let (h, w) = (
-                    shape[0].as_u64().unwrap_or(0) as u32,
-                    shape[1].as_u64().unwrap_or(0) as u32,
-                );
+                let (h, w) = image_hw(key, &info["features"][key])?;
                 let chunk = ints(column(&b, &format!("videos/{key}/chunk_index"), &path)?)?;
                 let file = ints(column(&b, &format!("videos/{key}/file_index"), &path)?)?;
                 let from = floats(column(&b, &format!("videos/{key}/from_timestamp"), &path)?)?;
@@ -311,12 +381,15 @@ impl Dataset {
             .context("info.json: no features")?;
         let mut image_keys = Vec::new();
         let mut video_keys = Vec::new();
+        let mut sizes = BTreeMap::new();
         for (k, f) in features {
             match f["dtype"].as_str() {
                 Some("image") => image_keys.push(k.clone()),
                 Some("video") => video_keys.push(k.clone()),
-                _ => {}
+                _ => continue,
             }
+            let hw = image_hw(k, f).with_context(|| format!("{}", info_path.display()))?;
+            sizes.insert(k.clone(), hw);
         }
         let tasks = read_tasks(root)?;
         let videos = if video_keys.is_empty() {
@@ -338,7 +411,19 @@ impl Dataset {
                 let ac = vectors(column(&b, "action", &path)?)?;
                 let mut imgs: Vec<BTreeMap<String, RgbImage>> = vec![BTreeMap::new(); b.num_rows()];
                 for k in &image_keys {
+                    let (h, w) = sizes[k];
                     for (i, im) in images(column(&b, k, &path)?, k)?.into_iter().enumerate() {
+                        // The encoded image must be the size the feature declares, so a
+                        // mislabelled layout is an error here rather than garbage elsewhere.
+                        if (im.height(), im.width()) != (h, w) {
+                            bail!(
+                                "{}: image {i} of {k} is {}x{}, but info.json's shape and names \
+                                 say {h}x{w}",
+                                path.display(),
+                                im.height(),
+                                im.width()
+                            );
+                        }
                         imgs[i].insert(k.clone(), im);
                     }
                 }
@@ -773,4 +858,39 @@ fn write_parquet(path: &Path, batch: RecordBatch) -> Result<()> {
     w.write(&batch)?;
     w.close()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn image_layouts_are_read_from_shape_and_names() {
+        let hw = |f: Value| image_hw("cam", &f);
+        let names_last = json!(["height", "width", "channels"]);
+        let names_first = json!(["channels", "height", "width"]);
+        assert_eq!(
+            hw(json!({"shape": [224, 256, 3], "names": names_last})).unwrap(),
+            (224, 256)
+        );
+        assert_eq!(
+            hw(json!({"shape": [3, 224, 256], "names": names_first})).unwrap(),
+            (224, 256)
+        );
+        // Without names, the end that is 3 tells.
+        assert_eq!(hw(json!({"shape": [3, 180, 320]})).unwrap(), (180, 320));
+        assert_eq!(hw(json!({"shape": [180, 320, 3]})).unwrap(), (180, 320));
+        // The video stream's recorded size must agree.
+        let v = json!({"shape": [3, 180, 320], "names": names_first,
+                       "info": {"video.height": 320, "video.width": 180}});
+        assert!(hw(v).unwrap_err().to_string().contains("320x180"));
+        for bad in [
+            json!({"shape": [3, 64, 3]}),
+            json!({"shape": [64, 64, 4]}),
+            json!({"shape": [64, 64]}),
+            json!({"shape": [64, 64, 3], "names": ["x", "y", "z"]}),
+        ] {
+            assert!(hw(bad.clone()).is_err(), "{bad}");
+        }
+    }
 }
