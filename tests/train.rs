@@ -758,6 +758,7 @@ fn trained_heads_record_their_output_mode() {
                 log_every: 1,
                 resume: false,
                 progress: false,
+                device: run::train_device(false).unwrap(),
             },
         )
         .unwrap();
@@ -942,6 +943,23 @@ fn a_channel_first_dataset_trains_like_its_channel_last_twin() {
         assert!(
             err.contains(want) && err.contains(mini::task::CAMERA_KEY),
             "{shape}: {err}"
+        );
+    }
+}
+
+/// `--device cuda` in a build without the `cuda` feature is refused with the fix; `cpu` is the
+/// device every other test here trains on through `run::run` (the same code path a GPU run takes:
+/// only the device differs).
+#[test]
+fn the_training_device_is_chosen_by_flag() {
+    assert!(imle_vla::train::run::train_device(false).unwrap().is_cpu());
+    if !cfg!(feature = "cuda") {
+        let e = imle_vla::train::run::train_device(true)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("without the `cuda` feature") && e.contains("--device cpu"),
+            "{e}"
         );
     }
 }

@@ -90,6 +90,16 @@ pub struct TrainArgs {
     pub cameras: Vec<(String, String)>,
     #[arg(long)]
     pub no_progress: bool,
+    /// Where to train: `cuda` (the first GPU; needs a binary built with the `cuda` feature) or
+    /// `cpu`. f32 weights, optimiser state and EMA either way.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DeviceArg {
+    Cpu,
+    Cuda,
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -156,6 +166,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             log_every: a.log_every,
             resume: a.resume,
             progress: !a.no_progress,
+            device: run::train_device(a.device == DeviceArg::Cuda)?,
         },
     )?;
     eprintln!(

@@ -30,6 +30,23 @@ pub struct RunOptions {
     pub log_every: u64,
     pub resume: bool,
     pub progress: bool,
+    /// Where the step runs (`train_device`); weights, optimiser state and EMA stay f32 there.
+    pub device: Device,
+}
+
+/// The training device: the first CUDA GPU with `cuda` (a binary built with the `cuda` feature),
+/// else the CPU. The trainer runs the same code on either; only the tensors' device differs.
+pub fn train_device(cuda: bool) -> Result<Device> {
+    if !cuda {
+        return Ok(Device::Cpu);
+    }
+    if !cfg!(feature = "cuda") {
+        anyhow::bail!(
+            "--device cuda: this binary was built without the `cuda` feature \
+             (deploy/build-cuda.sh builds one); use --device cpu"
+        );
+    }
+    Device::new_cuda(0).context("--device cuda: no usable CUDA GPU")
 }
 
 pub struct RunSummary {
@@ -135,8 +152,7 @@ pub fn run(
 ) -> Result<RunSummary> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
-    let dev = Device::Cpu;
-    let mut tr = Trainer::new(cfg, &opts.backbone_file, &opts.head_init, tc, &dev)?;
+    let mut tr = Trainer::new(cfg, &opts.backbone_file, &opts.head_init, tc, &opts.device)?;
     let state = opts.out.join(STATE_DIR);
     if opts.resume && state.join("state.json").exists() {
         tr.load_state(&state)?;

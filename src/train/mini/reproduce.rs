@@ -109,6 +109,7 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
             log_every: 10,
             resume: false,
             progress: o.progress,
+            device: candle_core::Device::Cpu,
         },
     )?;
     let pretrain_s = t0.elapsed().as_secs_f64();
@@ -159,6 +160,7 @@ pub fn reproduce(o: &ReproOptions) -> Result<()> {
                 log_every: 10,
                 resume: false,
                 progress: o.progress,
+                device: candle_core::Device::Cpu,
             },
         )?;
         let file = format!("{name}.safetensors");
