@@ -9,7 +9,7 @@ use imle_vla::checkpoint::Checkpoint;
 use imle_vla::engine::{Engine, EngineOptions, InferParams, NoiseSource};
 use imle_vla::model::names::{expected_tensors, Part};
 use imle_vla::model::pi05::JointInputs;
-use imle_vla::model::Pi05Config;
+use imle_vla::model::{CimleOutput, Pi05Config};
 use imle_vla::train::lerobot::{Dataset, ImageStorage};
 use imle_vla::train::mini;
 use imle_vla::train::sample::Sample;
@@ -49,6 +49,8 @@ fn snapshot(tr: &Trainer) -> HashMap<String, Vec<f32>> {
 fn m1_loss_is_plain_mse_of_the_generator() {
     let tmp = tempfile::tempdir().unwrap();
     let (ck, samples) = setup(tmp.path());
+    // The default output is the authors' `direct`: the expert's output at t = 1 as it is.
+    assert_eq!(TrainConfig::default().output, CimleOutput::Direct);
     let tr = trainer(
         &ck,
         TrainConfig {
@@ -60,9 +62,9 @@ fn m1_loss_is_plain_mse_of_the_generator() {
     let (l, winners) = tr
         .cimle_loss(&batch, &mut StdRng::seed_from_u64(9))
         .unwrap();
-    assert_eq!(winners, vec![0; 4]);
+    assert_eq!(winners, vec![Some(0); 4]);
 
-    // The same noise, through the expert by hand: mean((z - v(z, 1) - a)^2).
+    // The same noise, through the expert by hand: mean((v(z, 1) - a)^2).
     let cfg = mini::mini_config();
     let (h, d) = (cfg.action_horizon, cfg.action_dim);
     let mut rng = StdRng::seed_from_u64(9);
@@ -77,12 +79,7 @@ fn m1_loss_is_plain_mse_of_the_generator() {
         .velocity(&ctx, &z, &tr.expert().condition(&[1.0]).unwrap())
         .unwrap();
     let a: Vec<f32> = batch.iter().flat_map(|s| s.actions.clone()).collect();
-    let pred = (z - v)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let pred = v.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     let want = pred
         .iter()
         .zip(&a)
@@ -130,7 +127,7 @@ fn cimle_winners_are_the_nearest_of_the_generated_candidates() {
             })
             .collect();
         let best = (0..m).min_by(|&a, &b| dist[a].total_cmp(&dist[b])).unwrap();
-        assert_eq!(winners[i], best, "sample {i}: distances {dist:?}");
+        assert_eq!(winners[i], Some(best), "sample {i}: distances {dist:?}");
     }
 }
 
@@ -420,6 +417,8 @@ fn a_trained_head_file_serves_as_the_cimle_head() {
             batch_size: 4,
             lr: 1e-2,
             warmup: 0,
+            // The mode the miniature checkpoint's config.json serves its cimle head with.
+            output: mini::CIMLE_OUTPUT,
             ..Default::default()
         },
     );
@@ -427,7 +426,11 @@ fn a_trained_head_file_serves_as_the_cimle_head() {
         tr.train_step(&samples).unwrap();
     }
     let head = tmp.path().join("head.safetensors");
-    candle_core::safetensors::save(&tr.head_tensors(), &head).unwrap();
+    imle_vla::train::run::save_head(&tr, &head).unwrap();
+    assert_eq!(
+        imle_vla::train::run::head_output(&head).unwrap(),
+        Some(mini::CIMLE_OUTPUT)
+    );
     Checkpoint::open(&head, &mini::mini_config(), Some(Part::Head)).unwrap();
     let run = |cimle: Option<PathBuf>| {
         let e = Engine::load(
@@ -497,6 +500,466 @@ fn the_default_model_loads_and_answers_with_both_heads() {
                 .all(|x| x.is_finite() && (-0.5..1.5).contains(x)),
             "{head}: {:?}",
             r.actions
+        );
+    }
+}
+
+fn max_abs(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+/// The training step against the IMLE-VLA authors' LeRobot fork (`pi05-imle-tiny`, made by
+/// running their `_forward_imle`): the checkpoint loaded through `checkpoint::detect` (main
+/// weights), the trainer's own candidate pass, distances (`mse-true-dims`: mean over the chunk and
+/// the 7 true action dims), argmin and per-element loss on the fixture's noise. Tolerance 1e-4
+/// (the bound): both sides are f32 and differ by summation order and f32
+/// transcendentals; the measured differences are printed (~1e-6).
+#[test]
+fn the_cimle_step_matches_the_authors_lerobot_fork() {
+    use imle_vla::checkpoint::{self, DetectOptions, WeightSet};
+    use imle_vla::model::PrefixInputs;
+    use imle_vla::train::loss::Distance;
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/pi05-imle-tiny");
+    let dev = Device::Cpu;
+    let opts = DetectOptions {
+        weight_set: Some(WeightSet::Main),
+        ..Default::default()
+    };
+    let d = checkpoint::detect(&dir, &opts).unwrap();
+    let tc = TrainConfig {
+        m: 2,
+        distance: Distance::MseTrueDims,
+        output: CimleOutput::Direct,
+        ..Default::default()
+    };
+    let tr = Trainer::from_detected(&d, tc, &dev).unwrap();
+    // The robot's 7 action dims come from the checkpoint's LeRobot features.
+    assert_eq!(tr.action_dims(), 7);
+    let t = candle_core::safetensors::load(dir.join("inputs.safetensors"), &dev).unwrap();
+    let out = candle_core::safetensors::load(dir.join("outputs.safetensors"), &dev).unwrap();
+
+    // The prefix of both rows: present cameras and valid tokens, packed as the trainer packs a
+    // batch of samples.
+    let toks = t["tokens"].to_vec2::<i64>().unwrap();
+    let tm = t["masks"].to_vec2::<u8>().unwrap();
+    let im = [
+        t["img_mask_0"].to_vec1::<u8>().unwrap(),
+        t["img_mask_1"].to_vec1::<u8>().unwrap(),
+    ];
+    let (mut imgs, mut per, mut tokens) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..2 {
+        let mut n = 0;
+        for (c, key) in ["image_0", "image_1"].iter().enumerate() {
+            if im[c][r] != 0 {
+                imgs.push(t[*key].narrow(0, r, 1).unwrap());
+                n += 1;
+            }
+        }
+        per.push(n);
+        tokens.push(
+            toks[r]
+                .iter()
+                .zip(&tm[r])
+                .filter(|(_, &m)| m != 0)
+                .map(|(&x, _)| x as u32)
+                .collect::<Vec<u32>>(),
+        );
+    }
+    let imgs = Tensor::cat(&imgs, 0).unwrap();
+    let inp = PrefixInputs {
+        images: Some(&imgs),
+        images_per_obs: &per,
+        tokens: &tokens,
+    };
+    let cache = tr.backbone().prefix(&inp, false).unwrap().cache;
+    let step = tr
+        .cimle_step(&cache, &t["actions"], &t["imle_noise"])
+        .unwrap();
+
+    // Candidates, rows b*k + j as the fixture's [b, j].
+    let cands = step
+        .candidates
+        .as_ref()
+        .unwrap()
+        .reshape((2, 2, 50, 32))
+        .unwrap();
+    let dc = max_abs(&cands, &out["imle_candidates"]);
+    eprintln!("candidates: max abs diff {dc:e}");
+    assert!(dc < 1e-4, "candidates differ by {dc}");
+    // And they are what the engine's cimle head, loaded the normal way, serves for that noise:
+    // training and serving read the expert's output by the same rule.
+    let served = imle_vla::engine::load_model(&d, DType::F32, &dev).unwrap();
+    let head = served.heads.iter().find(|h| h.name() == "cimle").unwrap();
+    let ctx = head
+        .expert()
+        .suffix_context(&served.backbone.prefix(&inp, false).unwrap().cache, 2)
+        .unwrap();
+    let s = head.sample(&ctx, &t["imle_noise"], None).unwrap();
+    let ds = max_abs(&s, step.candidates.as_ref().unwrap());
+    eprintln!("candidates vs the served cimle head: max abs diff {ds:e}");
+    assert!(ds < 1e-5, "trainer and engine differ by {ds}");
+
+    // Distances and the argmin.
+    let want = out["imle_dists"].to_vec2::<f32>().unwrap();
+    let dd = step
+        .dists
+        .iter()
+        .flatten()
+        .zip(want.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0f32, f32::max);
+    eprintln!(
+        "distances {:?} vs {want:?}: max abs diff {dd:e}",
+        step.dists
+    );
+    assert!(dd < 1e-4, "distances differ by {dd}");
+    let best: Vec<Option<usize>> = out["imle_best_idx"]
+        .to_vec1::<i64>()
+        .unwrap()
+        .iter()
+        .map(|&j| Some(j as usize))
+        .collect();
+    assert_eq!(step.winners, best);
+    // The fixture's rows pick different candidates, so a fixed index could not pass.
+    assert_eq!(best, vec![Some(0), Some(1)]);
+
+    // The per-element loss of the recomputed winners, and the fork's scalar loss: the mean over
+    // the 7 true dims (`PI05Policy.forward` keeps `[..., :7]`).
+    let dl = max_abs(&step.sq_err, &out["imle_loss"]);
+    eprintln!("per-element loss: max abs diff {dl:e}");
+    assert!(dl < 1e-4, "loss differs by {dl}");
+    let want_loss = out["imle_loss"]
+        .narrow(2, 0, 7)
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let got_loss = step.loss.unwrap().to_scalar::<f32>().unwrap();
+    eprintln!("loss {got_loss} vs {want_loss}");
+    assert!((got_loss - want_loss).abs() < 1e-4 * want_loss.max(1.0));
+    // The fork's statistics: mean distance, best distance without and with gradient.
+    let stats = out["imle_stats"].to_vec1::<f64>().unwrap();
+    let flat: Vec<f32> = step.dists.iter().flatten().copied().collect();
+    let mean = flat.iter().sum::<f32>() / 4.0;
+    let best_mean = step.dists.iter().map(|r| r[0].min(r[1])).sum::<f32>() / 2.0;
+    assert!(
+        (mean as f64 - stats[0]).abs() < 1e-4,
+        "{mean} vs {}",
+        stats[0]
+    );
+    assert!(
+        (best_mean as f64 - stats[1]).abs() < 1e-4,
+        "{best_mean} vs {}",
+        stats[1]
+    );
+    assert!(
+        (got_loss as f64 - stats[2]).abs() < 1e-4,
+        "{got_loss} vs {}",
+        stats[2]
+    );
+
+    // mse-all-dims reads all 32 dims: on this fixture's targets (padding zero, candidates not)
+    // its distances are different numbers, so the option is not a no-op here.
+    let tr32 = Trainer::from_detected(
+        &d,
+        TrainConfig {
+            distance: Distance::MseAllDims,
+            output: CimleOutput::Direct,
+            ..Default::default()
+        },
+        &dev,
+    )
+    .unwrap();
+    let s32 = tr32
+        .cimle_step(&cache, &t["actions"], &t["imle_noise"])
+        .unwrap();
+    let all = out["imle_candidates"]
+        .broadcast_sub(&t["actions"].unsqueeze(1).unwrap())
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .mean((2, 3))
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    for (g, w) in s32.dists.iter().flatten().zip(all.iter().flatten()) {
+        assert!((g - w).abs() < 1e-4, "all-dims distance {g} vs {w}");
+    }
+    assert!((s32.dists[0][0] - step.dists[0][0]).abs() > 1e-3);
+}
+
+/// Epsilon drops a sample whose candidates all lie inside it (no fallback to the nearest): with
+/// a huge epsilon every sample is dropped and the step updates nothing; with a tiny one all stay.
+#[test]
+fn epsilon_drops_samples_whose_candidates_are_all_inside_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ck, samples) = setup(tmp.path());
+    let tc = |eps: f32| TrainConfig {
+        m: 2,
+        epsilon: Some(eps),
+        batch_size: 4,
+        lr: 1e-2,
+        warmup: 0,
+        ..Default::default()
+    };
+    let mut tr = trainer(&ck, tc(1e6));
+    let before = snapshot(&tr);
+    let s = tr.train_step(&samples).unwrap();
+    assert_eq!((s.kept, s.step), (0, 1));
+    assert!(
+        snapshot(&tr) == before,
+        "a step with every sample dropped changed weights"
+    );
+    let batch: Vec<&Sample> = samples.iter().take(3).collect();
+    let (_, w) = tr
+        .cimle_loss(&batch, &mut StdRng::seed_from_u64(1))
+        .unwrap();
+    assert_eq!(w, vec![None; 3]);
+    let mut tr = trainer(&ck, tc(1e-6));
+    let s = tr.train_step(&samples).unwrap();
+    assert_eq!(s.kept, 4);
+    assert!(snapshot(&tr) != before);
+}
+
+/// A run writes its head in the authors' `direct` convention by default and says so in the
+/// file; `residual` is recorded as residual; a flow head records no cimle output. The miniature's
+/// config, training and evaluation all use `mini::CIMLE_OUTPUT`, which is what the built-in
+/// model was trained with (residual).
+#[test]
+fn trained_heads_record_their_output_mode() {
+    use imle_vla::train::run::{self, RunOptions, HEAD_FILE};
+    use imle_vla::train::Objective;
+    let tmp = tempfile::tempdir().unwrap();
+    let (ck, samples) = setup(tmp.path());
+    let w = ck.join("model.safetensors");
+    let train = |name: &str, tc: TrainConfig| {
+        let out = tmp.path().join(name);
+        run::run(
+            &mini::mini_config(),
+            TrainConfig {
+                steps: 1,
+                batch_size: 2,
+                ..tc
+            },
+            &samples,
+            &RunOptions {
+                out: out.clone(),
+                backbone_file: w.clone(),
+                head_init: w.clone(),
+                save_every: 0,
+                log_every: 1,
+                resume: false,
+                progress: false,
+                device: run::train_device(false).unwrap(),
+            },
+        )
+        .unwrap();
+        let head = out.join(HEAD_FILE);
+        // Still a plain head file for the loader.
+        Checkpoint::open(&head, &mini::mini_config(), Some(Part::Head)).unwrap();
+        (
+            run::head_output(&head).unwrap(),
+            run::file_metadata(&head).unwrap(),
+        )
+    };
+    let (o, meta) = train("direct", TrainConfig::default());
+    assert_eq!(o, Some(CimleOutput::Direct));
+    assert_eq!(meta["imle_vla.objective"], "cimle");
+    assert_eq!(meta["imle_vla.distance"], "mse-true-dims");
+    assert_eq!(meta["imle_vla.weights"], "live");
+    let (o, _) = train(
+        "residual",
+        TrainConfig {
+            output: CimleOutput::Residual,
+            ..Default::default()
+        },
+    );
+    assert_eq!(o, Some(CimleOutput::Residual));
+    let (o, meta) = train(
+        "flow",
+        TrainConfig {
+            objective: Objective::Flow,
+            ..Default::default()
+        },
+    );
+    assert_eq!((o, meta["imle_vla.objective"].as_str()), (None, "flow"));
+
+    // The miniature: config.json, and the built-in model shipped from it, say residual.
+    assert_eq!(mini::CIMLE_OUTPUT, CimleOutput::Residual);
+    let cfg = imle_vla::engine::CheckpointConfig::load(&ck).unwrap();
+    assert_eq!(cfg.heads.cimle.unwrap().output, mini::CIMLE_OUTPUT);
+    let builtin =
+        imle_vla::engine::CheckpointConfig::load(&imle_vla::engine::default_model_dir()).unwrap();
+    assert_eq!(builtin.heads.cimle.unwrap().output, mini::CIMLE_OUTPUT);
+}
+
+/// With EMA on, the published head (what head.safetensors holds and serving reads) is the EMA of
+/// the live weights: after one step with decay 0.5 it is exactly halfway between the initial and
+/// the live weights (1e-6: one f32 multiply-add of values of order 1), and differs from both.
+#[test]
+fn the_published_head_is_the_ema_of_the_live_weights() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (ck, samples) = setup(tmp.path());
+    let mut tr = trainer(
+        &ck,
+        TrainConfig {
+            batch_size: 4,
+            lr: 1e-2,
+            warmup: 0,
+            ema: Some(0.5),
+            ..Default::default()
+        },
+    );
+    let init = snapshot(&tr);
+    tr.train_step(&samples).unwrap();
+    let live = snapshot(&tr);
+    let published = tr.head_tensors();
+    let mut moved = 0;
+    for (n, t) in &published {
+        let p = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for ((a, b), c) in init[n].iter().zip(&live[n]).zip(&p) {
+            let want = 0.5 * a + 0.5 * b;
+            assert!((c - want).abs() <= 1e-6, "{n}: {c} vs {want}");
+            moved += usize::from(a != b);
+        }
+    }
+    assert!(
+        moved > 0,
+        "the step moved nothing, so the check proved nothing"
+    );
+}
+
+/// Rewrite the camera feature of the dataset at `dir` in its info.json.
+fn set_camera_feature(dir: &Path, shape: serde_json::Value, names: serde_json::Value) {
+    let p = dir.join("meta/info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+    let f = &mut info["features"][mini::task::CAMERA_KEY];
+    f["shape"] = shape;
+    f["names"] = names;
+    std::fs::write(&p, serde_json::to_string_pretty(&info).unwrap()).unwrap();
+}
+
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().flatten() {
+        let t = to.join(e.file_name());
+        if e.path().is_dir() {
+            copy_tree(&e.path(), &t);
+        } else {
+            std::fs::copy(e.path(), t).unwrap();
+        }
+    }
+}
+
+/// A dataset declaring its camera channel-first (`[3, H, W]`, names `[channels, height, width]`,
+/// as many hub datasets do) reads to the same frames and trains to the same loss, step for step
+/// (exactly: the same data through the same code), as its channel-last twin. With ffmpeg the
+/// cameras are videos, where the frame size comes from the declared layout (reading `shape[0..1]`
+/// as H, W decoded a channel-first video at 3x32: garbage); without it PNGs, which carry their own
+/// size and are checked against the declaration (so without ffmpeg the twins' equality holds by
+/// construction and the refusals are what is tested). Layouts that contradict the images or cannot
+/// be told apart are refused, naming the feature.
+#[test]
+fn a_channel_first_dataset_trains_like_its_channel_last_twin() {
+    let tmp = tempfile::tempdir().unwrap();
+    let last = tmp.path().join("last");
+    let storage = if ffmpeg_installed() {
+        ImageStorage::Video
+    } else {
+        eprintln!("ffmpeg is not installed: the twins store PNGs");
+        ImageStorage::Png
+    };
+    mini::make_dataset_as(&last, 3, 5, storage).unwrap();
+    let first = tmp.path().join("first");
+    copy_tree(&last, &first);
+    let s = mini::task::IMAGE_SIZE;
+    set_camera_feature(
+        &first,
+        serde_json::json!([3, s, s]),
+        serde_json::json!(["channels", "height", "width"]),
+    );
+    let ck = tmp.path().join("ck");
+    mini::init_checkpoint(&ck, &last, 2).unwrap();
+    let load = |ds: &Path| imle_vla::train::run::load_samples(&ck, ds, &[]).unwrap().1;
+    let (a, b) = (load(&last), load(&first));
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert!(x.images == y.images && x.actions == y.actions);
+    }
+    let tc = TrainConfig {
+        batch_size: 4,
+        lr: 1e-2,
+        warmup: 0,
+        ..Default::default()
+    };
+    let (mut ta, mut tb) = (trainer(&ck, tc.clone()), trainer(&ck, tc));
+    for _ in 0..3 {
+        let (la, lb) = (
+            ta.train_step(&a).unwrap().loss,
+            tb.train_step(&b).unwrap().loss,
+        );
+        assert_eq!(la, lb);
+    }
+
+    // Refused: names saying channel-first over a channel-last shape (32 channels), a shape that
+    // disagrees with the images, and a shape whose layout cannot be told without names.
+    let bad = tmp.path().join("bad");
+    let cases = [
+        (
+            serde_json::json!([s, s, 3]),
+            serde_json::json!(["channels", "height", "width"]),
+            "channels",
+        ),
+        (
+            serde_json::json!([3, s / 2, s]),
+            serde_json::json!(["channels", "height", "width"]),
+            "info.json's shape and names say 16x32",
+        ),
+        (
+            serde_json::json!([3, s, 3]),
+            serde_json::Value::Null,
+            "ambiguous",
+        ),
+    ];
+    for (shape, names, want) in cases {
+        // A video's stream size is not probed, so only decoded PNGs are checked against the
+        // declared size.
+        if want.contains("16x32") && storage == ImageStorage::Video {
+            continue;
+        }
+        let _ = std::fs::remove_dir_all(&bad);
+        copy_tree(&last, &bad);
+        set_camera_feature(&bad, shape.clone(), names);
+        let err = format!("{:#}", Dataset::open(&bad).unwrap_err());
+        assert!(
+            err.contains(want) && err.contains(mini::task::CAMERA_KEY),
+            "{shape}: {err}"
+        );
+    }
+}
+
+/// `--device cuda` in a build without the `cuda` feature is refused with the fix; `cpu` is the
+/// device every other test here trains on through `run::run` (the same code path a GPU run takes:
+/// only the device differs).
+#[test]
+fn the_training_device_is_chosen_by_flag() {
+    assert!(imle_vla::train::run::train_device(false).unwrap().is_cpu());
+    if !cfg!(feature = "cuda") {
+        let e = imle_vla::train::run::train_device(true)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("without the `cuda` feature") && e.contains("--device cpu"),
+            "{e}"
         );
     }
 }

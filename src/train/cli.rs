@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 
+use super::loss::Distance;
+use super::recipe::{self, Overrides, Recipe};
 use super::run::{self, RunOptions, MODEL_FILE};
 use super::trainer::{Objective, TrainConfig};
 use crate::engine::CheckpointConfig;
@@ -25,37 +27,53 @@ pub struct TrainArgs {
     pub out: PathBuf,
     #[arg(long, value_enum, default_value = "cimle")]
     pub objective: Objective,
-    /// Candidates per sample (1 = plain L2 regression).
-    #[arg(long, default_value_t = 2)]
-    pub m: usize,
-    /// Reject candidates closer than this (Euclidean, normalised chunk) before assignment.
+    /// The IMLE-VLA authors' recipe: lr, weight decay, EMA, m and batch as they trained
+    /// (libero: 1.25e-5, 1e-2, 0.999, 2, 140, 10k steps; droid: 1.75e-5, 1e-2, 0.99, 2, 96);
+    /// the checkpoint's horizon must be the recipe's chunk (50 / 16). Explicit flags win.
+    #[arg(long, value_enum)]
+    pub recipe: Option<Recipe>,
+    /// Candidates per sample (1 = plain L2 regression) [default: 2].
+    #[arg(long)]
+    pub m: Option<usize>,
+    /// Reject candidates closer than this (a Euclidean norm over the elements --distance reads,
+    /// normalised space) before assignment; a sample with none left is dropped from the step.
     #[arg(long)]
     pub epsilon: Option<f32>,
+    /// Candidate distance and loss: mse-true-dims (the authors' LeRobot fork), mse-all-dims
+    /// (their JAX fork: padded dims trained toward 0), euclidean (unsquared, IMLE Policy).
+    #[arg(long, value_enum, default_value = "mse-true-dims")]
+    pub distance: Distance,
     /// Initial head weights (a head file or full checkpoint; default: the checkpoint's weights,
     /// i.e. its flow head).
     #[arg(long)]
     pub init_head: Option<PathBuf>,
-    #[arg(long, default_value_t = 1000)]
-    pub steps: u64,
-    #[arg(long, default_value_t = 32)]
-    pub batch_size: usize,
-    #[arg(long, default_value_t = 1e-4)]
-    pub lr: f64,
+    /// [default: 1000]
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// [default: 32]
+    #[arg(long)]
+    pub batch_size: Option<usize>,
+    /// Peak learning rate (warm-up, then cosine to a tenth) [default: 1e-4].
+    #[arg(long)]
+    pub lr: Option<f64>,
     #[arg(long, default_value_t = 100)]
     pub warmup: u64,
-    #[arg(long, default_value_t = 1e-6)]
-    pub weight_decay: f64,
+    /// AdamW's decoupled weight decay [default: 1e-6].
+    #[arg(long)]
+    pub weight_decay: Option<f64>,
     /// Global gradient-norm clip (0: off).
     #[arg(long, default_value_t = 1.0)]
     pub clip: f64,
-    /// EMA decay of the published weights (e.g. 0.999).
+    /// EMA decay of the head weights (e.g. 0.999): head.safetensors then holds the EMA (what is
+    /// served); the live weights are in state/live.safetensors.
     #[arg(long)]
     pub ema: Option<f64>,
     /// Train the VLM backbone too (flow objective only; cIMLE freezes it as the paper does).
     #[arg(long)]
     pub train_backbone: bool,
-    /// How the cimle generator's output is read.
-    #[arg(long, value_enum, default_value = "residual")]
+    /// How the cimle generator's output is read: `direct` (the expert's output at t = 1, the
+    /// IMLE-VLA authors' convention) or `residual` (`z - v(z, 1)`). Recorded in head.safetensors.
+    #[arg(long, value_enum, default_value = "direct")]
     pub output: OutputArg,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -72,6 +90,16 @@ pub struct TrainArgs {
     pub cameras: Vec<(String, String)>,
     #[arg(long)]
     pub no_progress: bool,
+    /// Where to train: `cuda` (the first GPU; needs a binary built with the `cuda` feature) or
+    /// `cpu`. f32 weights, optimiser state and EMA either way.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DeviceArg {
+    Cpu,
+    Cuda,
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -93,31 +121,39 @@ pub fn train(a: TrainArgs) -> Result<()> {
     let ck = CheckpointConfig::load(&a.checkpoint)?;
     let cfg = ck.model.resolve()?;
     let weights = a.checkpoint.join(&ck.weights);
-    let (_, samples) = run::load_samples(&a.checkpoint, &a.dataset, &a.cameras)?;
+    let base = TrainConfig {
+        objective: a.objective,
+        epsilon: a.epsilon,
+        distance: a.distance,
+        output: match a.output {
+            OutputArg::Residual => CimleOutput::Residual,
+            OutputArg::Direct => CimleOutput::Direct,
+        },
+        warmup: a.warmup,
+        final_lr_frac: 0.1,
+        clip: a.clip,
+        train_backbone: a.train_backbone,
+        seed: a.seed,
+        ..Default::default()
+    };
+    let over = Overrides {
+        lr: a.lr,
+        weight_decay: a.weight_decay,
+        ema: a.ema,
+        m: a.m,
+        batch_size: a.batch_size,
+        steps: a.steps,
+    };
+    // Before the (slow) dataset load, so a recipe that does not fit fails at once.
+    let mut tc = recipe::apply(base, a.recipe, &over, cfg.action_horizon)?;
+    let (enc, samples) = run::load_samples(&a.checkpoint, &a.dataset, &a.cameras)?;
     eprintln!(
         "{} training frames from {}",
         samples.len(),
         a.dataset.display()
     );
-    let tc = TrainConfig {
-        objective: a.objective,
-        m: a.m,
-        epsilon: a.epsilon,
-        output: match a.output {
-            OutputArg::Residual => CimleOutput::Residual,
-            OutputArg::Direct => CimleOutput::Direct,
-        },
-        steps: a.steps,
-        batch_size: a.batch_size,
-        lr: a.lr,
-        warmup: a.warmup,
-        final_lr_frac: 0.1,
-        weight_decay: a.weight_decay,
-        clip: a.clip,
-        ema: a.ema,
-        train_backbone: a.train_backbone,
-        seed: a.seed,
-    };
+    // The robot's dims are those the action stats describe; the rest is padding.
+    tc.action_dims = Some(run::robot_action_dims(&enc)?);
     let s = run::run(
         &cfg,
         tc,
@@ -130,6 +166,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
             log_every: a.log_every,
             resume: a.resume,
             progress: !a.no_progress,
+            device: run::train_device(a.device == DeviceArg::Cuda)?,
         },
     )?;
     eprintln!(

@@ -1,6 +1,7 @@
 //! Driving a training run: the loop with a progress bar (loss, steps/s), the JSONL log,
 //! periodic checkpoints of the head (and of the whole model when the backbone trains), resume.
 
+use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -10,8 +11,8 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::sample::Sample;
-use super::trainer::{TrainConfig, Trainer};
-use crate::model::Pi05Config;
+use super::trainer::{Objective, TrainConfig, Trainer};
+use crate::model::{CimleOutput, Pi05Config};
 
 /// Files a run writes in its output directory.
 pub const HEAD_FILE: &str = "head.safetensors";
@@ -29,6 +30,23 @@ pub struct RunOptions {
     pub log_every: u64,
     pub resume: bool,
     pub progress: bool,
+    /// Where the step runs (`train_device`); weights, optimiser state and EMA stay f32 there.
+    pub device: Device,
+}
+
+/// The training device: the first CUDA GPU with `cuda` (a binary built with the `cuda` feature),
+/// else the CPU. The trainer runs the same code on either; only the tensors' device differs.
+pub fn train_device(cuda: bool) -> Result<Device> {
+    if !cuda {
+        return Ok(Device::Cpu);
+    }
+    if !cfg!(feature = "cuda") {
+        anyhow::bail!(
+            "--device cuda: this binary was built without the `cuda` feature \
+             (deploy/build-cuda.sh builds one); use --device cpu"
+        );
+    }
+    Device::new_cuda(0).context("--device cuda: no usable CUDA GPU")
 }
 
 pub struct RunSummary {
@@ -38,8 +56,84 @@ pub struct RunSummary {
     pub step: u64,
 }
 
+/// safetensors metadata keys a head file written by the trainer carries.
+pub const META_OBJECTIVE: &str = "imle_vla.objective";
+/// How a cimle head's output is read (`direct` or `residual`): a head trained one way and served
+/// the other produces wrong actions with no error, so the file says which it is.
+pub const META_CIMLE_OUTPUT: &str = "imle_vla.cimle_output";
+
+/// Write the trainer's head (pi0.5 names) with its objective and output mode in the metadata.
+pub fn save_head(tr: &Trainer, path: &Path) -> Result<()> {
+    let mut meta = HashMap::from([(
+        META_OBJECTIVE.to_string(),
+        match tr.tc.objective {
+            Objective::Cimle => "cimle",
+            Objective::Flow => "flow",
+        }
+        .to_string(),
+    )]);
+    // Which weights the file holds: the EMA is what a run publishes when it keeps one.
+    meta.insert(
+        "imle_vla.weights".into(),
+        match tr.tc.ema {
+            Some(d) => format!("ema {d}"),
+            None => "live".into(),
+        },
+    );
+    if tr.tc.objective == Objective::Cimle {
+        meta.insert(
+            META_CIMLE_OUTPUT.to_string(),
+            tr.tc.output.as_str().to_string(),
+        );
+        meta.insert("imle_vla.m".into(), tr.tc.m.to_string());
+        let d = serde_json::to_value(tr.tc.distance)?;
+        meta.insert("imle_vla.distance".into(), d.as_str().unwrap_or("").into());
+    }
+    let tensors = tr.head_tensors();
+    safetensors::serialize_to_file(&tensors, Some(meta), path)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// The `__metadata__` of a safetensors file (empty when it has none), read from the header only.
+pub fn file_metadata(path: &Path) -> Result<HashMap<String, String>> {
+    use std::io::Read;
+    let mut f =
+        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut n = [0u8; 8];
+    f.read_exact(&mut n)?;
+    let n = u64::from_le_bytes(n);
+    // safetensors caps the header at 100 MB; a larger length is not a safetensors file.
+    if n > 100_000_000 {
+        anyhow::bail!("{} is not a safetensors file", path.display());
+    }
+    let mut h = vec![0u8; n as usize];
+    f.read_exact(&mut h)?;
+    let v: serde_json::Value = serde_json::from_slice(&h)
+        .with_context(|| format!("{}: unreadable safetensors header", path.display()))?;
+    Ok(v.get("__metadata__")
+        .and_then(|m| m.as_object())
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string())))
+                .collect()
+        })
+        .unwrap_or_default())
+}
+
+/// The output mode a trained cimle head file records (`None`: not recorded, e.g. a head from
+/// before this field or from another tool).
+pub fn head_output(path: &Path) -> Result<Option<CimleOutput>> {
+    file_metadata(path)?
+        .get(META_CIMLE_OUTPUT)
+        .map(|s| {
+            s.parse()
+                .map_err(|e: String| anyhow::anyhow!("{}: {e}", path.display()))
+        })
+        .transpose()
+}
+
 fn save(tr: &Trainer, opts: &RunOptions) -> Result<()> {
-    candle_core::safetensors::save(&tr.head_tensors(), opts.out.join(HEAD_FILE))?;
+    save_head(tr, &opts.out.join(HEAD_FILE))?;
     if tr.tc.train_backbone {
         candle_core::safetensors::save(
             &tr.full_tensors(&opts.backbone_file)?,
@@ -58,8 +152,7 @@ pub fn run(
 ) -> Result<RunSummary> {
     std::fs::create_dir_all(&opts.out)
         .with_context(|| format!("cannot create {}", opts.out.display()))?;
-    let dev = Device::Cpu;
-    let mut tr = Trainer::new(cfg, &opts.backbone_file, &opts.head_init, tc, &dev)?;
+    let mut tr = Trainer::new(cfg, &opts.backbone_file, &opts.head_init, tc, &opts.device)?;
     let state = opts.out.join(STATE_DIR);
     if opts.resume && state.join("state.json").exists() {
         tr.load_state(&state)?;
@@ -106,7 +199,7 @@ pub fn run(
         if opts.log_every > 0 && (tr.step % opts.log_every == 0 || tr.step == total) {
             let line = serde_json::json!({
                 "step": s.step, "loss": s.loss, "loss_smoothed": ema_loss, "lr": s.lr,
-                "grad_norm": s.grad_norm, "steps_per_s": rate,
+                "grad_norm": s.grad_norm, "kept": s.kept, "steps_per_s": rate,
                 "elapsed_s": t0.elapsed().as_secs_f64(),
             });
             writeln!(log, "{line}")?;
@@ -123,6 +216,17 @@ pub fn run(
         steps_per_s: (tr.step - start_step) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
         step: tr.step,
     })
+}
+
+/// The robot's action dims: the length of the checkpoint's action statistics (the model's
+/// remaining dims are zero padding).
+pub fn robot_action_dims(enc: &super::sample::SampleEncoder) -> Result<usize> {
+    let a = &enc.stats.actions;
+    a.q01
+        .as_ref()
+        .or(a.mean.as_ref())
+        .map(|v| v.len())
+        .context("the action norm stats have neither q01 nor mean")
 }
 
 /// The frames of a dataset as samples for the checkpoint in `dir`.
