@@ -750,3 +750,46 @@ fn missing_or_malformed_files_name_the_file_and_the_fix() {
     let e = err(dir);
     assert!(e.contains("several openpi norm stats"), "{e}");
 }
+
+#[test]
+fn a_head_files_recorded_output_mode_is_honoured() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    engine::demo::write_demo_checkpoint(dir).unwrap();
+    // Re-save the demo's cIMLE head with the trainer's metadata saying it is a residual head.
+    let bytes = std::fs::read(dir.join(engine::demo::CIMLE_HEAD_FILE)).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let meta = HashMap::from([(
+        checkpoint::head_meta::META_CIMLE_OUTPUT.to_string(),
+        "residual".to_string(),
+    )]);
+    let head = dir.join("residual_head.safetensors");
+    safetensors::serialize_to_file(st.tensors(), Some(meta), &head).unwrap();
+    // Configured as direct (config.json's demo head points at another file; name this one).
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("config.json")).unwrap()).unwrap();
+    config["heads"]["cimle"]["weights"] = "residual_head.safetensors".into();
+    config["heads"]["cimle"]["output"] = "direct".into();
+    std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
+    let err = format!(
+        "{:#}",
+        Engine::load(dir, EngineOptions::default()).err().unwrap()
+    );
+    assert!(err.contains("trained as a `residual` cIMLE head"), "{err}");
+    // Given by flag without --cimle-output, the file's own mode is taken.
+    let e = Engine::load(
+        dir,
+        EngineOptions {
+            cimle_weights: Some(head),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let cimle = e
+        .metadata()
+        .heads
+        .iter()
+        .find(|h| h.name == "cimle")
+        .unwrap();
+    assert_eq!(cimle.output, "residual");
+}

@@ -6,6 +6,7 @@
 pub mod compose;
 pub mod config;
 pub mod formats;
+pub mod head_meta;
 pub mod shapes;
 pub mod tensors;
 

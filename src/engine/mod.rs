@@ -137,6 +137,26 @@ pub fn load_model(d: &Detected, dtype: DType, device: &Device) -> Result<LoadedM
     };
     let mut heads: Vec<Box<dyn ActionHead>> = Vec::new();
     if let Some(c) = &ck.heads.cimle {
+        if let Some(f) = &c.weights {
+            let path = dir.join(f);
+            let recorded = match path.is_file() {
+                true => checkpoint::head_meta::head_output(&path)?,
+                false => None, // the open below names the missing file
+            };
+            if let Some(recorded) = recorded {
+                if recorded != c.output {
+                    bail!(
+                        "{} was trained as a `{}` cIMLE head but is configured as `{}`: its \
+                         actions would be wrong; set the head's `output` (or --cimle-output) to \
+                         `{}`",
+                        path.display(),
+                        recorded.as_str(),
+                        c.output.as_str(),
+                        recorded.as_str()
+                    );
+                }
+            }
+        }
         let expert = expert_from(c.weights.as_deref()).context("loading the cimle head")?;
         heads.push(Box::new(CimleHead::new("cimle", expert, c.output)?));
     }
@@ -222,9 +242,14 @@ impl Engine {
             let c = d.config.heads.cimle.get_or_insert_with(Default::default);
             let p = std::path::absolute(p).unwrap_or_else(|_| p.clone());
             c.weights = Some(p.display().to_string());
-            if let Some(o) = opts.cimle_output {
-                c.output = o;
-            }
+            // The flag wins; else the mode the trainer recorded in the file; else `direct`.
+            c.output = match opts.cimle_output {
+                Some(o) => o,
+                None => checkpoint::head_meta::head_output(&p)
+                    .ok()
+                    .flatten()
+                    .unwrap_or_default(),
+            };
         }
         if let Some(t) = &opts.tokenizer {
             let t = &std::path::absolute(t).unwrap_or_else(|_| t.clone());

@@ -12,7 +12,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use super::sample::Sample;
 use super::trainer::{Objective, TrainConfig, Trainer};
-use crate::model::{CimleOutput, Pi05Config};
+use crate::model::Pi05Config;
 
 /// Files a run writes in its output directory.
 pub const HEAD_FILE: &str = "head.safetensors";
@@ -56,11 +56,9 @@ pub struct RunSummary {
     pub step: u64,
 }
 
-/// safetensors metadata keys a head file written by the trainer carries.
-pub const META_OBJECTIVE: &str = "imle_vla.objective";
-/// How a cimle head's output is read (`direct` or `residual`): a head trained one way and served
-/// the other produces wrong actions with no error, so the file says which it is.
-pub const META_CIMLE_OUTPUT: &str = "imle_vla.cimle_output";
+pub use crate::checkpoint::head_meta::{
+    file_metadata, head_output, META_CIMLE_OUTPUT, META_OBJECTIVE,
+};
 
 /// Write the trainer's head (pi0.5 names) with its objective and output mode in the metadata.
 pub fn save_head(tr: &Trainer, path: &Path) -> Result<()> {
@@ -92,44 +90,6 @@ pub fn save_head(tr: &Trainer, path: &Path) -> Result<()> {
     let tensors = tr.head_tensors();
     safetensors::serialize_to_file(&tensors, Some(meta), path)
         .with_context(|| format!("cannot write {}", path.display()))
-}
-
-/// The `__metadata__` of a safetensors file (empty when it has none), read from the header only.
-pub fn file_metadata(path: &Path) -> Result<HashMap<String, String>> {
-    use std::io::Read;
-    let mut f =
-        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
-    let mut n = [0u8; 8];
-    f.read_exact(&mut n)?;
-    let n = u64::from_le_bytes(n);
-    // safetensors caps the header at 100 MB; a larger length is not a safetensors file.
-    if n > 100_000_000 {
-        anyhow::bail!("{} is not a safetensors file", path.display());
-    }
-    let mut h = vec![0u8; n as usize];
-    f.read_exact(&mut h)?;
-    let v: serde_json::Value = serde_json::from_slice(&h)
-        .with_context(|| format!("{}: unreadable safetensors header", path.display()))?;
-    Ok(v.get("__metadata__")
-        .and_then(|m| m.as_object())
-        .map(|m| {
-            m.iter()
-                .filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string())))
-                .collect()
-        })
-        .unwrap_or_default())
-}
-
-/// The output mode a trained cimle head file records (`None`: not recorded, e.g. a head from
-/// before this field or from another tool).
-pub fn head_output(path: &Path) -> Result<Option<CimleOutput>> {
-    file_metadata(path)?
-        .get(META_CIMLE_OUTPUT)
-        .map(|s| {
-            s.parse()
-                .map_err(|e: String| anyhow::anyhow!("{}: {e}", path.display()))
-        })
-        .transpose()
 }
 
 fn save(tr: &Trainer, opts: &RunOptions) -> Result<()> {
@@ -221,7 +181,7 @@ pub fn run(
 /// The robot's action dims: the length of the checkpoint's action statistics (the model's
 /// remaining dims are zero padding).
 pub fn robot_action_dims(enc: &super::sample::SampleEncoder) -> Result<usize> {
-    let a = &enc.stats.actions;
+    let a = &enc.stats().actions;
     a.q01
         .as_ref()
         .or(a.mean.as_ref())
