@@ -3,6 +3,7 @@
 //! Layers, dependencies pointing down only:
 //! - [`serve`]: transports (gRPC, HTTP, openpi websocket), validation, batching, metrics;
 //! - [`engine`]: observations in, actions out; ties preprocessing to the model;
+//! - [`checkpoint`]: checkpoint folders as shipped (formats, config translation, tensor table);
 //! - [`preprocess`]: images, prompts, tokenizer, normalisation stats, robot presets;
 //! - [`model`]: pure tensor code (SigLIP, Gemma, the two-expert pi0.5, action heads);
 //! - [`train`]: cIMLE / flow training, LeRobot datasets, the miniature experiment.

@@ -30,6 +30,7 @@ use super::config::{
 use super::shapes::infer_sizes;
 use super::tensors::{LoraScale, Naming, TensorTable, WeightSet};
 use crate::model::CimleOutput;
+use crate::preprocess::norm_stats;
 
 /// The kinds of checkpoint folder we recognise.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -622,13 +623,10 @@ fn lerobot_features(text: &str) -> Result<RobotLayout> {
 /// openpi asset ids under `assets/` (or the newest `<step>/assets/`): the directories holding a
 /// `norm_stats.json`, relative to `assets/` (`droid`, `physical-intelligence/libero`).
 fn find_asset_ids(dir: &Path) -> Vec<String> {
-    let Some(root) = assets_root(dir) else {
+    let Some(root) = norm_stats::openpi_assets_root(dir) else {
         return Vec::new();
     };
-    let mut found = Vec::new();
-    find_file(&root, "norm_stats.json", 3, &mut found);
-    found.sort();
-    found
+    norm_stats::openpi_stats_files(&root)
         .iter()
         .filter_map(|p| {
             p.parent()?
@@ -639,71 +637,13 @@ fn find_asset_ids(dir: &Path) -> Vec<String> {
         .collect()
 }
 
-/// `dir/assets`, else the numerically largest `dir/<step>/assets` (openpi's run directory).
-fn assets_root(dir: &Path) -> Option<PathBuf> {
-    let direct = dir.join("assets");
-    if direct.is_dir() {
-        return Some(direct);
-    }
-    let mut steps: Vec<(u64, PathBuf)> = std::fs::read_dir(dir)
-        .ok()?
-        .flatten()
-        .filter_map(|e| {
-            let n: u64 = e.file_name().to_str()?.parse().ok()?;
-            let a = e.path().join("assets");
-            a.is_dir().then_some((n, a))
-        })
-        .collect();
-    steps.sort();
-    steps.pop().map(|(_, p)| p)
-}
-
-fn find_file(dir: &Path, name: &str, depth: usize, out: &mut Vec<PathBuf>) {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for entry in entries.flatten() {
-        let p = entry.path();
-        if p.is_dir() {
-            if depth > 0 {
-                find_file(&p, name, depth - 1, out);
-            }
-        } else if p.file_name().is_some_and(|n| n == name) {
-            out.push(p);
-        }
-    }
-}
-
-/// The norm stats file, relative to `dir`: `norm_stats.json`, else openpi's
-/// `assets/<asset_id>/norm_stats.json` (also under the newest `<step>/`), else LeRobot's
-/// `policy_preprocessor.json`.
+/// The norm stats file, relative to `dir` (the one rule: `norm_stats::find_stats_file`).
 fn find_norm_stats(dir: &Path) -> Result<Option<String>> {
-    if dir.join("norm_stats.json").is_file() {
-        return Ok(Some("norm_stats.json".into()));
-    }
-    if let Some(root) = assets_root(dir) {
-        let mut found = Vec::new();
-        find_file(&root, "norm_stats.json", 3, &mut found);
-        found.sort();
-        if found.len() > 1 {
-            let list: Vec<String> = found.iter().map(|p| p.display().to_string()).collect();
-            bail!(
-                "several openpi norm stats found, cannot choose: {}; keep the one of this robot                  or copy it to {}/norm_stats.json",
-                list.join(", "),
-                dir.display()
-            );
-        }
-        if let Some(p) = found.first() {
-            return Ok(p
-                .strip_prefix(dir)
-                .ok()
-                .map(|r| r.to_string_lossy().to_string()));
-        }
-    }
-    Ok(dir
-        .join("policy_preprocessor.json")
-        .is_file()
-        .then(|| "policy_preprocessor.json".to_string()))
+    Ok(norm_stats::find_stats_file(dir)?.map(|p| {
+        p.strip_prefix(dir)
+            .map(|r| r.to_string_lossy().to_string())
+            .unwrap_or_else(|_| p.display().to_string())
+    }))
 }
 
 /// The tokenizer file in `dir`: `tokenizer.json`, else PaliGemma's SentencePiece model.

@@ -191,8 +191,7 @@ pub fn trim_actions(actions: &[f32], horizon: usize, width: usize, robot_dim: us
 }
 
 impl NormStats {
-    /// Find stats in a checkpoint directory: `norm_stats.json` in `dir`, else exactly one
-    /// `assets/**/norm_stats.json` (openpi), else `policy_preprocessor.json` (LeRobot).
+    /// Find stats in a checkpoint directory (see [`find_stats_file`]) and read them.
     /// `Ok(None)` when there are none; an error when a file exists but is unusable.
     pub fn load_dir(dir: &Path) -> Result<Option<NormStats>, PreprocessError> {
         Ok(Self::load_dir_with_source(dir)?.map(|(s, _)| s))
@@ -202,35 +201,9 @@ impl NormStats {
     pub fn load_dir_with_source(
         dir: &Path,
     ) -> Result<Option<(NormStats, StatsSource)>, PreprocessError> {
-        let direct = dir.join("norm_stats.json");
-        if direct.is_file() {
-            let stats = Self::load_openpi(&direct)?;
-            return Ok(Some((stats, StatsSource::Openpi { path: direct })));
-        }
-        let mut found = Vec::new();
-        find_named(&dir.join("assets"), "norm_stats.json", 4, &mut found);
-        found.sort();
-        match found.len() {
-            0 => {}
-            1 => {
-                let path = found.remove(0);
-                let stats = Self::load_openpi(&path)?;
-                return Ok(Some((stats, StatsSource::Openpi { path })));
-            }
-            _ => {
-                let list: Vec<String> = found.iter().map(|p| p.display().to_string()).collect();
-                return Err(err(format!(
-                    "several openpi norm stats found, cannot choose: {}",
-                    list.join(", ")
-                )));
-            }
-        }
-        let pre = dir.join("policy_preprocessor.json");
-        if pre.is_file() {
-            let (stats, path, eps) = Self::load_lerobot(&pre)?;
-            return Ok(Some((stats, StatsSource::LeRobot { path, eps })));
-        }
-        Ok(None)
+        find_stats_file(dir)?
+            .map(|p| Self::load_file_with_source(&p))
+            .transpose()
     }
 
     /// Read the stats file `path`: LeRobot's `policy_preprocessor*.json`, else openpi's
@@ -388,20 +361,75 @@ impl NormStats {
     }
 }
 
-fn find_named(dir: &Path, name: &str, depth: usize, out: &mut Vec<PathBuf>) {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for entry in entries.flatten() {
-        let p = entry.path();
-        if p.is_dir() {
-            if depth > 0 {
-                find_named(&p, name, depth - 1, out);
+/// openpi's assets folder of a checkpoint: `dir/assets`, else the numerically largest
+/// `dir/<step>/assets` (openpi's run directory holds one folder per saved step).
+pub fn openpi_assets_root(dir: &Path) -> Option<PathBuf> {
+    let direct = dir.join("assets");
+    if direct.is_dir() {
+        return Some(direct);
+    }
+    let mut steps: Vec<(u64, PathBuf)> = std::fs::read_dir(dir)
+        .ok()?
+        .flatten()
+        .filter_map(|e| {
+            let n: u64 = e.file_name().to_str()?.parse().ok()?;
+            let a = e.path().join("assets");
+            a.is_dir().then_some((n, a))
+        })
+        .collect();
+    steps.sort();
+    steps.pop().map(|(_, p)| p)
+}
+
+/// Every `norm_stats.json` under an assets root (`<asset_id>/norm_stats.json`, ids may nest as
+/// `physical-intelligence/libero`), sorted.
+pub fn openpi_stats_files(root: &Path) -> Vec<PathBuf> {
+    fn walk(dir: &Path, depth: usize, out: &mut Vec<PathBuf>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for entry in entries.flatten() {
+            let p = entry.path();
+            if p.is_dir() {
+                if depth > 0 {
+                    walk(&p, depth - 1, out);
+                }
+            } else if p.file_name().is_some_and(|n| n == "norm_stats.json") {
+                out.push(p);
             }
-        } else if p.file_name().is_some_and(|n| n == name) {
-            out.push(p);
         }
     }
+    let mut out = Vec::new();
+    walk(root, 4, &mut out);
+    out.sort();
+    out
+}
+
+/// The stats file of a checkpoint folder: `norm_stats.json`, else exactly one openpi
+/// `assets/<asset_id>/norm_stats.json` (also under the newest `<step>/`), else LeRobot's
+/// `policy_preprocessor.json`. Several openpi stats are refused (which robot's is meant?).
+pub fn find_stats_file(dir: &Path) -> Result<Option<PathBuf>, PreprocessError> {
+    let direct = dir.join("norm_stats.json");
+    if direct.is_file() {
+        return Ok(Some(direct));
+    }
+    if let Some(root) = openpi_assets_root(dir) {
+        let found = openpi_stats_files(&root);
+        if found.len() > 1 {
+            let list: Vec<String> = found.iter().map(|p| p.display().to_string()).collect();
+            return Err(err(format!(
+                "several openpi norm stats found, cannot choose: {}; keep the one of this robot \
+                 or copy it to {}",
+                list.join(", "),
+                direct.display()
+            )));
+        }
+        if let Some(p) = found.into_iter().next() {
+            return Ok(Some(p));
+        }
+    }
+    let pre = dir.join("policy_preprocessor.json");
+    Ok(pre.is_file().then_some(pre))
 }
 
 fn vec_from_json(v: &Value, what: &str) -> Result<Option<Vec<f32>>, PreprocessError> {
