@@ -13,6 +13,7 @@ mod types;
 pub use config::{
     CheckpointConfig, CimleHeadConfig, FlowHeadConfig, HeadsConfig, ModelSpec, PromptStyle,
 };
+pub use noise::MAX_ABS_NOISE;
 pub use types::*;
 
 use std::path::{Path, PathBuf};
@@ -377,7 +378,7 @@ impl Engine {
     pub fn infer_batch(&self, reqs: Vec<PreparedRequest>) -> Vec<Result<InferResult, EngineError>> {
         let n = reqs.len();
         match self.run_batch(reqs) {
-            Ok(results) => results.into_iter().map(Ok).collect(),
+            Ok(results) => results,
             Err(e) => {
                 tracing::error!(error = %e, "model failure");
                 (0..n)
@@ -387,7 +388,12 @@ impl Engine {
         }
     }
 
-    fn run_batch(&self, reqs: Vec<PreparedRequest>) -> Result<Vec<InferResult>> {
+    /// Runs the batch; an `Err` is a failure of the whole batch, an `Err` row a failure of that
+    /// request alone (non-finite actions).
+    fn run_batch(
+        &self,
+        reqs: Vec<PreparedRequest>,
+    ) -> Result<Vec<Result<InferResult, EngineError>>> {
         let n = reqs.len();
         if n == 0 {
             return Ok(Vec::new());
@@ -426,7 +432,7 @@ impl Engine {
         let backbone_s = t0.elapsed().as_secs_f64();
 
         let (hz, d) = (self.cfg.action_horizon, self.cfg.action_dim);
-        let mut out: Vec<Option<InferResult>> = (0..n).map(|_| None).collect();
+        let mut out: Vec<Option<Result<InferResult, EngineError>>> = (0..n).map(|_| None).collect();
         let mut start = 0;
         while start < n {
             let key = (reqs[order[start]].head, reqs[order[start]].steps);
@@ -462,14 +468,32 @@ impl Engine {
                     .map_err(|e| anyhow::anyhow!("{e}"))?;
                 }
                 let actions = norm_stats::trim_actions(&flat, hz, d, self.robot.action_dim);
-                out[i] = Some(InferResult {
-                    actions,
-                    horizon: hz,
-                    action_dim: self.robot.action_dim,
-                    head: head.name().to_string(),
-                    batch_size: n,
-                    backbone_s,
-                    head_s,
+                // A robot must never receive NaN or infinity as a command. Rows are independent
+                // (padding is masked), so one bad row fails alone and the others are served.
+                out[i] = Some(match actions.iter().position(|v| !v.is_finite()) {
+                    Some(k) => {
+                        tracing::error!(
+                            head = head.name(),
+                            value = actions[k],
+                            index = k,
+                            "the model produced a non-finite action; answering INTERNAL"
+                        );
+                        Err(EngineError::internal(format!(
+                            "the model produced a non-finite action ({} at index {k} of the \
+                             chunk, head `{}`); nothing was returned",
+                            actions[k],
+                            head.name()
+                        )))
+                    }
+                    None => Ok(InferResult {
+                        actions,
+                        horizon: hz,
+                        action_dim: self.robot.action_dim,
+                        head: head.name().to_string(),
+                        batch_size: n,
+                        backbone_s,
+                        head_s,
+                    }),
                 });
             }
             start += len;
@@ -512,7 +536,9 @@ impl Engine {
         obs
     }
 
-    /// Run one request per head so the first real request does not pay one-time costs.
+    /// Run one request per head so the first real request does not pay one-time costs. Fails when
+    /// any head's actions are not finite (checked per row by `infer_batch`), so a server never
+    /// reports ready on a model that would answer with NaN.
     pub fn warmup(&self) -> Result<()> {
         let obs = self.example_observation();
         let mut reqs = Vec::new();
@@ -527,8 +553,8 @@ impl Engine {
                     .map_err(|e| anyhow::anyhow!("warm-up request: {e}"))?,
             );
         }
-        for r in self.infer_batch(reqs) {
-            r.map_err(|e| anyhow::anyhow!("warm-up: {e}"))?;
+        for (r, h) in self.infer_batch(reqs).into_iter().zip(&self.heads) {
+            r.map_err(|e| anyhow::anyhow!("warm-up of head `{}`: {}", h.name(), e.message))?;
         }
         Ok(())
     }

@@ -7,6 +7,11 @@ use rand_distr::{Distribution, StandardNormal};
 
 use super::types::{EngineError, NoiseSource};
 
+/// Largest magnitude accepted in explicit noise. A standard normal draw beyond 10 has probability
+/// about 1e-23, so no honest chunk holds one; the heads were never trained on such inputs, and
+/// values near f32's range turn into non-finite actions inside the network.
+pub const MAX_ABS_NOISE: f32 = 10.0;
+
 /// `n` standard normal f32 values for `source`.
 pub fn draw(source: &NoiseSource, n: usize) -> Result<Vec<f32>, EngineError> {
     match source {
@@ -26,6 +31,13 @@ pub fn draw(source: &NoiseSource, n: usize) -> Result<Vec<f32>, EngineError> {
                     v[i]
                 )));
             }
+            if let Some(i) = v.iter().position(|x| x.abs() > MAX_ABS_NOISE) {
+                return Err(EngineError::invalid(format!(
+                    "initial noise value {i} is {}; standard normal noise is bounded to \
+                     |z| <= {MAX_ABS_NOISE}",
+                    v[i]
+                )));
+            }
             Ok(v.clone())
         }
     }
@@ -33,4 +45,20 @@ pub fn draw(source: &NoiseSource, n: usize) -> Result<Vec<f32>, EngineError> {
 
 fn normals(rng: &mut StdRng, n: usize) -> Vec<f32> {
     (0..n).map(|_| StandardNormal.sample(rng)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn explicit_noise_is_bounded_to_what_a_standard_normal_gives() {
+        let ok = vec![MAX_ABS_NOISE, -MAX_ABS_NOISE, 0.0, 1.5];
+        assert_eq!(draw(&NoiseSource::Explicit(ok.clone()), 4).unwrap(), ok);
+        for bad in [10.001f32, -11.0, 1e30, 3e38] {
+            let e = draw(&NoiseSource::Explicit(vec![0.0, bad]), 2).unwrap_err();
+            assert!(e.message.contains("initial noise value 1"), "{}", e.message);
+            assert!(e.message.contains("|z| <= 10"), "{}", e.message);
+        }
+    }
 }
