@@ -5,6 +5,7 @@
 //! Names are fixed: dashboards are written against them. Units are seconds.
 
 use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
@@ -57,17 +58,48 @@ impl Transport {
     }
 }
 
-/// Per-head event times inside the sliding window: (when, actions in that result).
-#[derive(Default)]
+/// Slots of the sliding window: its memory is fixed whatever the request rate.
+const RATE_SLOTS: u64 = 100;
+
+/// Per-head counts inside the sliding window, in `RATE_SLOTS` slots of equal width: (slot
+/// number since `origin`, forward passes, actions).
 struct Window {
-    events: VecDeque<(Instant, u64)>,
+    origin: Instant,
+    slots: VecDeque<(u64, u64, u64)>,
+}
+
+impl Default for Window {
+    fn default() -> Self {
+        Self {
+            origin: Instant::now(),
+            slots: VecDeque::new(),
+        }
+    }
 }
 
 impl Window {
+    fn slot(&self, now: Instant) -> u64 {
+        let width = RATE_WINDOW.as_nanos() / RATE_SLOTS as u128;
+        (now.saturating_duration_since(self.origin).as_nanos() / width) as u64
+    }
+
+    fn record(&mut self, now: Instant, actions: u64) {
+        let slot = self.slot(now);
+        match self.slots.back_mut() {
+            Some((s, passes, acts)) if *s == slot => {
+                *passes += 1;
+                *acts += actions;
+            }
+            _ => self.slots.push_back((slot, 1, actions)),
+        }
+        self.prune(now);
+    }
+
     fn prune(&mut self, now: Instant) {
-        while let Some(&(t, _)) = self.events.front() {
-            if now.duration_since(t) > RATE_WINDOW {
-                self.events.pop_front();
+        let current = self.slot(now);
+        while let Some(&(s, _, _)) = self.slots.front() {
+            if current - s >= RATE_SLOTS {
+                self.slots.pop_front();
             } else {
                 break;
             }
@@ -77,16 +109,20 @@ impl Window {
     /// (forward passes per second, actions per second) over the window.
     fn rates(&self) -> (f64, f64) {
         let secs = RATE_WINDOW.as_secs_f64();
-        let passes = self.events.len() as f64;
-        let actions: u64 = self.events.iter().map(|&(_, a)| a).sum();
-        (passes / secs, actions as f64 / secs)
+        let passes: u64 = self.slots.iter().map(|&(_, p, _)| p).sum();
+        let actions: u64 = self.slots.iter().map(|&(_, _, a)| a).sum();
+        (passes as f64 / secs, actions as f64 / secs)
     }
 }
+
+/// Requests between drains of the histogram buffers (see `Metrics::request_finished`).
+const UPKEEP_EVERY: u64 = 1024;
 
 pub struct Metrics {
     recorder: PrometheusRecorder,
     handle: PrometheusHandle,
     windows: Mutex<HashMap<String, Window>>,
+    finished: AtomicU64,
 }
 
 impl Default for Metrics {
@@ -117,6 +153,7 @@ impl Metrics {
             recorder,
             handle,
             windows: Mutex::new(HashMap::new()),
+            finished: AtomicU64::new(0),
         };
         m.describe();
         // Gauges that exist from the start, so a scrape of an idle server shows them at 0.
@@ -227,6 +264,11 @@ impl Metrics {
         .increment(1);
         self.histogram(REQUEST_DURATION, vec![head, tr])
             .record(total.as_secs_f64());
+        // The exporter buffers every histogram sample until a scrape or an upkeep folds it into
+        // the buckets: unscraped, that buffer grew by ~40 bytes per request for good.
+        if self.finished.fetch_add(1, Ordering::Relaxed) % UPKEEP_EVERY == UPKEEP_EVERY - 1 {
+            self.handle.run_upkeep();
+        }
     }
 
     pub fn queue_wait(&self, wait: Duration) {
@@ -250,8 +292,7 @@ impl Metrics {
         let now = Instant::now();
         let mut windows = self.windows.lock().unwrap_or_else(|e| e.into_inner());
         let w = windows.entry(head.to_string()).or_default();
-        w.events.push_back((now, actions));
-        w.prune(now);
+        w.record(now, actions);
         let (hz, aps) = w.rates();
         drop(windows);
         self.gauge(INFERENCE_HZ, label()).set(hz);
