@@ -88,6 +88,11 @@ fn decode_encoded(bytes: &[u8], camera: &str) -> Result<RgbImage, PreprocessErro
             )))
         }
     }
+    if let Some(why) = incomplete(bytes) {
+        return Err(PreprocessError::new(format!(
+            "camera `{camera}`: {why} (truncated file?)"
+        )));
+    }
     // The decoder checks the header against these limits before allocating, which stops
     // decompression bombs (a tiny PNG claiming 60000x60000 pixels).
     let mut reader = reader;
@@ -107,6 +112,94 @@ fn decode_encoded(bytes: &[u8], camera: &str) -> Result<RgbImage, PreprocessErro
     // Grey, grey+alpha, RGBA and 16-bit images become RGB8; alpha is dropped, not composited,
     // as `np.asarray(PIL.Image.convert("RGB"))` would do on the client.
     Ok(decoded.to_rgb8())
+}
+
+/// Why encoded bytes are not a complete JPEG or PNG file, if they are not: a JPEG must reach
+/// its end-of-image marker, a PNG its IEND chunk. Decoders fill a truncated image with grey
+/// (JPEG) or stop early without an error, and the robot would act on half a picture. Bytes that
+/// are neither format are left to the decoder to refuse. Data after the end marker is allowed
+/// (some cameras append it).
+pub fn incomplete(bytes: &[u8]) -> Option<&'static str> {
+    const PNG: &[u8] = &[0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
+    if bytes.starts_with(&[0xFF, 0xD8]) {
+        (!jpeg_complete(bytes)).then_some("the JPEG data ends before its end-of-image marker")
+    } else if bytes.starts_with(PNG) {
+        (!png_complete(bytes)).then_some("the PNG data ends before its IEND chunk")
+    } else {
+        None
+    }
+}
+
+/// Walks the JPEG's marker segments (and the entropy-coded data after each start-of-scan) to the
+/// end-of-image marker. Segment lengths are followed, so an end marker inside an embedded
+/// thumbnail does not count.
+fn jpeg_complete(b: &[u8]) -> bool {
+    let mut i = 2;
+    loop {
+        if b.get(i) != Some(&0xFF) {
+            return false;
+        }
+        while b.get(i) == Some(&0xFF) {
+            i += 1;
+        }
+        let Some(&marker) = b.get(i) else {
+            return false;
+        };
+        i += 1;
+        match marker {
+            0xD9 => return true,
+            // Markers without a length: restart markers and TEM.
+            0xD0..=0xD7 | 0x01 => continue,
+            _ => {}
+        }
+        let Some(len) = b
+            .get(i..i + 2)
+            .map(|l| u16::from_be_bytes([l[0], l[1]]) as usize)
+        else {
+            return false;
+        };
+        if len < 2 || i + len > b.len() {
+            return false;
+        }
+        i += len;
+        if marker == 0xDA {
+            // Entropy-coded data: 0xFF is followed by 0x00 (a stuffed byte), a restart marker or
+            // fill bytes; anything else is the next marker.
+            loop {
+                let Some(k) = b[i..].iter().position(|&x| x == 0xFF) else {
+                    return false;
+                };
+                i += k;
+                match b.get(i + 1) {
+                    None => return false,
+                    Some(0x00) | Some(0xD0..=0xD7) => i += 2,
+                    Some(0xFF) => i += 1,
+                    Some(_) => break,
+                }
+            }
+        }
+    }
+}
+
+/// Walks the PNG's chunks (length, type, data, CRC) to IEND.
+fn png_complete(b: &[u8]) -> bool {
+    let mut i = 8;
+    loop {
+        let Some(head) = b.get(i..i + 8) else {
+            return false;
+        };
+        let len = u32::from_be_bytes([head[0], head[1], head[2], head[3]]) as usize;
+        let Some(end) = i.checked_add(12).and_then(|e| e.checked_add(len)) else {
+            return false;
+        };
+        if end > b.len() {
+            return false;
+        }
+        if &head[4..8] == b"IEND" {
+            return true;
+        }
+        i = end;
+    }
 }
 
 /// The size openpi's `resize_with_pad` scales the content to, and the top-left paste offset.
@@ -283,10 +376,51 @@ mod tests {
         let e = decode(&ImageData::Encoded(bytes), "base_0_rgb")
             .unwrap_err()
             .to_string();
-        assert!(
-            e.contains("base_0_rgb") && e.contains("cannot decode"),
-            "{e}"
-        );
+        assert!(e.contains("base_0_rgb") && e.contains("truncated"), "{e}");
+    }
+
+    fn encoded(img: &RgbImage, format: ImageFormat) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        img.write_to(&mut Cursor::new(&mut bytes), format).unwrap();
+        bytes
+    }
+
+    #[test]
+    fn every_truncation_of_a_jpeg_or_png_is_refused() {
+        // A JPEG cut in half still decodes (the decoder fills the rest with grey): the check on
+        // the end marker is what refuses it, at every cut point.
+        let img = gradient(48, 40);
+        for format in [ImageFormat::Jpeg, ImageFormat::Png] {
+            let full = encoded(&img, format);
+            assert!(incomplete(&full).is_none(), "{format:?}");
+            assert!(decode(&ImageData::Encoded(full.clone()), "cam").is_ok());
+            for cut in 2..full.len() {
+                let e = decode(&ImageData::Encoded(full[..cut].to_vec()), "cam");
+                assert!(
+                    e.is_err(),
+                    "{format:?} cut to {cut} of {} decoded",
+                    full.len()
+                );
+            }
+            assert!(incomplete(&full[..full.len() / 2]).is_some(), "{format:?}");
+            // Bytes after the end marker are allowed (some cameras append them).
+            let mut padded = full.clone();
+            padded.extend_from_slice(&[0, 0, 0xFF, 0xD9, 1, 2]);
+            assert!(incomplete(&padded).is_none(), "{format:?}");
+        }
+    }
+
+    #[test]
+    fn a_thumbnail_end_marker_inside_a_segment_does_not_count() {
+        let full = encoded(&gradient(24, 24), ImageFormat::Jpeg);
+        // An APP1 segment holding FF D9 (as an embedded thumbnail would), right after SOI.
+        let mut app1 = vec![0xFF, 0xE1, 0x00, 0x08, 0xFF, 0xD8, 0xFF, 0xD9, 0x00, 0x00];
+        let mut with_thumb = full[..2].to_vec();
+        with_thumb.append(&mut app1);
+        with_thumb.extend_from_slice(&full[2..]);
+        assert!(incomplete(&with_thumb).is_none());
+        // Cut inside the scan, after the thumbnail's end marker: still truncated.
+        assert!(incomplete(&with_thumb[..with_thumb.len() - 30]).is_some());
     }
 
     #[test]
