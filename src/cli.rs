@@ -138,6 +138,20 @@ pub struct ServeArgs {
     /// Longest wait for in-flight work at shutdown, seconds [default: 30].
     #[arg(long, env = "IMLE_VLA_SHUTDOWN_GRACE_S")]
     pub shutdown_grace_s: Option<u64>,
+    /// Most open connections on each of the HTTP and websocket ports (websocket sessions count);
+    /// more are closed at once [default: 1024].
+    #[arg(long, env = "IMLE_VLA_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Longest wait for an HTTP request's headers, also the longest a kept-alive HTTP connection
+    /// may idle, seconds [default: 10].
+    #[arg(long, env = "IMLE_VLA_HEADER_READ_TIMEOUT_S")]
+    pub header_read_timeout_s: Option<u64>,
+    /// Longest wait for a `POST /v1/infer` body, seconds [default: 30].
+    #[arg(long, env = "IMLE_VLA_BODY_READ_TIMEOUT_S")]
+    pub body_read_timeout_s: Option<u64>,
+    /// Most concurrent streams (RPCs) on one gRPC connection [default: 256].
+    #[arg(long, env = "IMLE_VLA_MAX_STREAMS_PER_CONNECTION")]
+    pub max_streams_per_connection: Option<u32>,
 }
 
 /// The `--config` file: the same options, all optional.
@@ -166,6 +180,10 @@ pub struct FileConfig {
     pub tls_key: Option<PathBuf>,
     pub drain_delay_ms: Option<u64>,
     pub shutdown_grace_s: Option<u64>,
+    pub max_connections: Option<usize>,
+    pub header_read_timeout_s: Option<u64>,
+    pub body_read_timeout_s: Option<u64>,
+    pub max_streams_per_connection: Option<u32>,
 }
 
 /// Everything `serve` needs after merging flags, environment, file and defaults.
@@ -174,6 +192,16 @@ pub struct ResolvedServe {
     pub checkpoint: Option<PathBuf>,
     pub engine: imle_vla::engine::EngineOptions,
     pub config: ServeConfig,
+}
+
+/// An empty key (often `--api-key "$KEY"` with KEY unset) would turn authentication off without
+/// a word: refuse it, as an empty key file is refused.
+fn non_empty_key(key: String, what: &str) -> anyhow::Result<String> {
+    anyhow::ensure!(
+        !key.trim().is_empty(),
+        "{what} is empty; give a non-empty key, or leave it out to serve without one"
+    );
+    Ok(key)
 }
 
 fn read_key_file(path: &Path) -> anyhow::Result<String> {
@@ -199,10 +227,10 @@ impl ServeArgs {
         let db = BatcherConfig::default();
         let dl = Limits::default();
         let api_key = match (self.api_key, self.api_key_file) {
-            (Some(k), _) => Some(k),
+            (Some(k), _) => Some(non_empty_key(k, "--api-key")?),
             (None, Some(f)) => Some(read_key_file(&f)?),
             (None, None) => match (file.api_key, file.api_key_file) {
-                (Some(k), _) => Some(k),
+                (Some(k), _) => Some(non_empty_key(k, "api_key in the config file")?),
                 (None, Some(f)) => Some(read_key_file(&f)?),
                 (None, None) => None,
             },
@@ -249,8 +277,26 @@ impl ServeArgs {
                     .max_message_bytes
                     .or(file.max_message_bytes)
                     .unwrap_or(dl.max_message_bytes),
+                body_read_timeout: self
+                    .body_read_timeout_s
+                    .or(file.body_read_timeout_s)
+                    .map(Duration::from_secs)
+                    .unwrap_or(dl.body_read_timeout),
                 ..dl
             },
+            max_connections: self
+                .max_connections
+                .or(file.max_connections)
+                .unwrap_or(d.max_connections),
+            header_read_timeout: self
+                .header_read_timeout_s
+                .or(file.header_read_timeout_s)
+                .map(Duration::from_secs)
+                .unwrap_or(d.header_read_timeout),
+            max_streams_per_connection: self
+                .max_streams_per_connection
+                .or(file.max_streams_per_connection)
+                .unwrap_or(d.max_streams_per_connection),
             api_key,
             protect_health: self.protect_health || file.protect_health.unwrap_or(false),
             tls,
@@ -358,6 +404,61 @@ mod tests {
             .resolve()
             .unwrap();
         assert_eq!(r.config.api_key.as_deref(), Some("flag"));
+    }
+
+    #[test]
+    fn an_empty_api_key_is_refused_wherever_it_comes_from() {
+        for flag in ["", "  "] {
+            let e = parse(&["--api-key", flag]).resolve().unwrap_err();
+            assert!(format!("{e:#}").contains("--api-key is empty"), "{e:#}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dir.path().join("serve.toml");
+        std::fs::write(&cfg, "api_key = \"\"\n").unwrap();
+        let e = parse(&["--config", cfg.to_str().unwrap()])
+            .resolve()
+            .unwrap_err();
+        assert!(
+            format!("{e:#}").contains("api_key in the config file is empty"),
+            "{e:#}"
+        );
+        let key = dir.path().join("key.txt");
+        std::fs::write(&key, "\n").unwrap();
+        assert!(parse(&["--api-key-file", key.to_str().unwrap()])
+            .resolve()
+            .is_err());
+        // A real key still works.
+        let r = parse(&["--api-key", "k"]).resolve().unwrap();
+        assert_eq!(r.config.api_key.as_deref(), Some("k"));
+    }
+
+    #[test]
+    fn connection_limits_have_flags() {
+        let r = parse(&[
+            "--max-connections",
+            "7",
+            "--header-read-timeout-s",
+            "3",
+            "--body-read-timeout-s",
+            "4",
+            "--max-streams-per-connection",
+            "5",
+        ])
+        .resolve()
+        .unwrap();
+        assert_eq!(r.config.max_connections, 7);
+        assert_eq!(r.config.header_read_timeout, Duration::from_secs(3));
+        assert_eq!(r.config.limits.body_read_timeout, Duration::from_secs(4));
+        assert_eq!(r.config.max_streams_per_connection, 5);
+        let d = parse(&[]).resolve().unwrap().config;
+        assert_eq!(
+            (
+                d.max_connections,
+                d.header_read_timeout.as_secs(),
+                d.max_streams_per_connection
+            ),
+            (1024, 10, 256)
+        );
     }
 
     #[test]

@@ -8,7 +8,6 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use tracing_subscriber::EnvFilter;
 
 use cli::{BenchServeArgs, Cli, Command, LogFormat, ServeArgs};
 use imle_vla::engine::{Engine, EngineOptions};
@@ -16,42 +15,24 @@ use imle_vla::serve::loadgen::{self, LoadConfig};
 use imle_vla::serve::{self, BatcherConfig, PolicyModel};
 
 fn init_logs(format: LogFormat) {
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_target(false)
-        .with_writer(std::io::stderr);
-    match format {
-        LogFormat::Text => builder.init(),
-        LogFormat::Json => builder.json().flatten_event(true).init(),
-    }
+    serve::logging::init(match format {
+        LogFormat::Text => serve::logging::LogFormat::Text,
+        LogFormat::Json => serve::logging::LogFormat::Json,
+    });
 }
 
 /// The checkpoint to load: the given directory, or the built-in model (the trained miniature,
-/// compiled in), written once per content fingerprint into the user's cache directory (or the
-/// temp directory) and reused after that.
+/// compiled in), kept in the user's cache directory (or the temp directory), checked against the
+/// embedded bytes at every start and rewritten where it differs.
 fn checkpoint_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
     if let Some(dir) = given {
         return Ok(dir);
     }
-    let base = std::env::var_os("XDG_CACHE_HOME")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
-        .unwrap_or_else(std::env::temp_dir);
-    let dir = base.join("imle-vla").join(format!(
-        "builtin-{}",
-        imle_vla::engine::builtin::fingerprint()
-    ));
-    if !dir.join("config.json").is_file() {
-        // Write beside and rename, so an interrupted write never looks complete.
-        let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
-        imle_vla::engine::builtin::write_builtin_model(&tmp)
-            .context("writing the built-in model")?;
-        if std::fs::rename(&tmp, &dir).is_err() {
-            // Another process won the race; use its copy.
-            let _ = std::fs::remove_dir_all(&tmp);
-        }
-        tracing::info!(dir = %dir.display(), "wrote the built-in model (the trained miniature)");
+    let dir = imle_vla::engine::builtin::cache_dir();
+    let rewritten = imle_vla::engine::builtin::ensure_builtin_model(&dir)
+        .context("writing the built-in model")?;
+    if !rewritten.is_empty() {
+        tracing::info!(dir = %dir.display(), files = ?rewritten, "wrote the built-in model (the trained miniature)");
     }
     Ok(dir)
 }

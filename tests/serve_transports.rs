@@ -494,7 +494,7 @@ async fn health_goes_serving_after_warmup_and_readiness_drops_first_on_shutdown(
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn open_streams_end_cleanly_on_shutdown() {
+async fn open_streams_answer_in_flight_requests_then_end_unavailable_on_shutdown() {
     let (h, _) = serve(
         FakeModel::new().with_cost(Duration::from_millis(200), Duration::ZERO),
         config(4, 1, 16),
@@ -506,10 +506,13 @@ async fn open_streams_end_cleanly_on_shutdown() {
     tx.send(good_request()).await.unwrap();
     tokio::time::sleep(Duration::from_millis(50)).await;
     let handle = tokio::spawn(h.shutdown());
-    // The request already sent is answered, then the stream ends without error.
+    // The request already sent is answered, then the stream ends UNAVAILABLE: the client knows
+    // that nothing it sends from now on will be answered here.
     let resp = out.message().await.unwrap().expect("in-flight answer");
     assert_eq!(code_of(&resp), Code::Ok);
-    assert!(out.message().await.unwrap().is_none());
+    let end = out.message().await.unwrap_err();
+    assert_eq!(end.code(), Code::Unavailable, "{end:?}");
+    assert!(end.message().contains("shutting down"), "{end:?}");
     tokio::time::timeout(Duration::from_secs(10), handle)
         .await
         .expect("shutdown hung")

@@ -1,10 +1,11 @@
 //! The batcher: one bounded queue for every transport, batches formed by size or delay, model work
 //! on dedicated OS threads.
 //!
-//! A batch closes when it holds `max_batch_size` requests, when every open streaming session and
-//! unary request in flight has a request in it (nobody else is expected, so a lone robot pays no
-//! batching delay), or
-//! `max_queue_delay` after a model thread started forming it, whichever comes first. The window
+//! A batch closes when it holds `max_batch_size` requests, when every session likely to send has
+//! a request in it (every unary request in flight, and every streaming session that sent within
+//! `ACTIVE_WINDOW`: nobody else is expected, so a lone robot pays no batching delay however many
+//! idle sessions are open), or `max_queue_delay` after a model thread started forming it,
+//! whichever comes first. The window
 //! opens when the model thread is free, not when the oldest request arrived: robots whose previous
 //! chunk was just delivered then still join the next batch, instead of the fleet splitting into
 //! groups that take turns (closed-loop clients otherwise settle into half-size batches). Before a batch runs, requests whose client has
@@ -12,9 +13,8 @@
 //! answered DEADLINE_EXCEEDED without running. Each request has its own oneshot channel, so a result
 //! can only reach the task that submitted it.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -58,6 +58,20 @@ pub struct Done {
     pub queue_wait: Duration,
 }
 
+/// A streaming session that sent nothing for this long is not waited for: it may be idle for
+/// good (an open but unused stream), and waiting for it would delay everyone else's batch.
+pub const ACTIVE_WINDOW: Duration = Duration::from_secs(1);
+
+/// One open session (a gRPC `Infer` stream, a websocket, or a unary request in flight).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct SessionId(u64);
+
+struct Session {
+    /// Unary requests are in flight by definition: always expected to send.
+    unary: bool,
+    last_submit: Option<Instant>,
+}
+
 struct Job<P> {
     prepared: P,
     head: String,
@@ -69,15 +83,27 @@ struct Job<P> {
 struct State<P> {
     jobs: VecDeque<Job<P>>,
     closed: bool,
+    sessions: HashMap<SessionId, Session>,
+    next_session: u64,
+}
+
+impl<P> State<P> {
+    /// Sessions likely to send soon: the ones a forming batch may wait for.
+    fn expected(&self, now: Instant) -> usize {
+        self.sessions
+            .values()
+            .filter(|s| {
+                s.unary
+                    || s.last_submit
+                        .is_some_and(|t| now.saturating_duration_since(t) < ACTIVE_WINDOW)
+            })
+            .count()
+    }
 }
 
 struct Shared<P> {
     state: Mutex<State<P>>,
     cv: Condvar,
-    /// Open streaming sessions (gRPC `Infer` streams, websocket sessions). When every one of them
-    /// already has a request queued, nobody else is expected, so the batch closes without waiting
-    /// out the delay: a lone robot pays no batching latency.
-    sessions: AtomicUsize,
 }
 
 impl<P> Shared<P> {
@@ -111,9 +137,10 @@ impl<M: PolicyModel> Batcher<M> {
             state: Mutex::new(State {
                 jobs: VecDeque::new(),
                 closed: false,
+                sessions: HashMap::new(),
+                next_session: 0,
             }),
             cv: Condvar::new(),
-            sessions: AtomicUsize::new(0),
         });
         let mut workers = Vec::new();
         for i in 0..config.model_threads {
@@ -142,17 +169,22 @@ impl<M: PolicyModel> Batcher<M> {
         &self.config
     }
 
-    /// Queue one prepared request. Never blocks: a full queue is RESOURCE_EXHAUSTED at once.
+    /// Queue one prepared request from `session` (if any). Never blocks: a full queue is
+    /// RESOURCE_EXHAUSTED at once.
     pub fn submit(
         &self,
         prepared: M::Prepared,
         head: &str,
         deadline: Option<Instant>,
+        session: Option<SessionId>,
     ) -> Result<oneshot::Receiver<Done>, ServeError> {
         let (tx, rx) = oneshot::channel();
         let mut st = self.shared.lock();
         if st.closed {
             return Err(ServeError::unavailable("server is shutting down"));
+        }
+        if let Some(s) = session.and_then(|id| st.sessions.get_mut(&id)) {
+            s.last_submit = Some(Instant::now());
         }
         if st.jobs.len() >= self.config.queue_capacity {
             // Clients that went away give their slot back before anyone is refused.
@@ -180,13 +212,27 @@ impl<M: PolicyModel> Batcher<M> {
         Ok(rx)
     }
 
-    /// A streaming session opened (see `Shared::sessions`).
-    pub fn session_opened(&self) {
-        self.shared.sessions.fetch_add(1, Ordering::SeqCst);
+    /// A streaming session opened; it is waited for once it has sent (see `ACTIVE_WINDOW`).
+    pub fn session_opened(&self) -> SessionId {
+        self.open(false)
     }
 
-    pub fn session_closed(&self) {
-        self.shared.sessions.fetch_sub(1, Ordering::SeqCst);
+    fn open(&self, unary: bool) -> SessionId {
+        let mut st = self.shared.lock();
+        let id = SessionId(st.next_session);
+        st.next_session += 1;
+        st.sessions.insert(
+            id,
+            Session {
+                unary,
+                last_submit: None,
+            },
+        );
+        id
+    }
+
+    pub fn session_closed(&self, id: SessionId) {
+        self.shared.lock().sessions.remove(&id);
         // A waiting batch may now hold a request from every remaining session.
         self.shared.cv.notify_all();
     }
@@ -194,8 +240,12 @@ impl<M: PolicyModel> Batcher<M> {
     /// Counts a unary request (HTTP `/v1/infer`, gRPC `InferOnce`) as a session while it is in
     /// flight, so a lone unary caller does not wait out the delay either.
     pub fn unary_session(&self) -> UnarySession<'_, M> {
-        self.session_opened();
-        UnarySession(self)
+        UnarySession(self, self.open(true))
+    }
+
+    /// Open sessions (streaming and unary).
+    pub fn sessions(&self) -> usize {
+        self.shared.lock().sessions.len()
     }
 
     /// Requests waiting now.
@@ -216,11 +266,17 @@ impl<M: PolicyModel> Batcher<M> {
 }
 
 /// See `Batcher::unary_session`.
-pub struct UnarySession<'a, M: PolicyModel>(&'a Batcher<M>);
+pub struct UnarySession<'a, M: PolicyModel>(&'a Batcher<M>, SessionId);
+
+impl<M: PolicyModel> UnarySession<'_, M> {
+    pub fn id(&self) -> SessionId {
+        self.1
+    }
+}
 
 impl<M: PolicyModel> Drop for UnarySession<'_, M> {
     fn drop(&mut self) {
-        self.0.session_closed();
+        self.0.session_closed(self.1);
     }
 }
 
@@ -261,11 +317,11 @@ impl<M: PolicyModel> Worker<M> {
         }
         let close_at = Instant::now() + self.max_delay;
         while st.jobs.len() < self.max_batch && !st.closed {
-            let sessions = self.shared.sessions.load(Ordering::SeqCst);
-            if sessions > 0 && st.jobs.len() >= sessions {
+            let now = Instant::now();
+            let expected = st.expected(now);
+            if expected > 0 && st.jobs.len() >= expected {
                 break;
             }
-            let now = Instant::now();
             if now >= close_at {
                 break;
             }
@@ -483,7 +539,7 @@ mod tests {
         // The first (held) batch takes request 0 after the delay would expire... so use the size:
         // submit 4 at once; the worker wakes with 4 queued and must not wait 10 s.
         let rxs: Vec<_> = (1..=4)
-            .map(|i| b.submit(i, "flow", None).unwrap())
+            .map(|i| b.submit(i, "flow", None, None).unwrap())
             .collect();
         let t0 = Instant::now();
         model.release();
@@ -508,7 +564,7 @@ mod tests {
         let b = start(&model, cfg(8, 60, 64));
         let t0 = Instant::now();
         let rxs: Vec<_> = (1..=3)
-            .map(|i| b.submit(i, "flow", None).unwrap())
+            .map(|i| b.submit(i, "flow", None, None).unwrap())
             .collect();
         for rx in rxs {
             let r = rx.blocking_recv().unwrap().result.unwrap();
@@ -524,52 +580,77 @@ mod tests {
     }
 
     #[test]
-    fn batch_closes_early_when_every_open_session_has_a_request_queued() {
-        let model = TestModel::new(false);
+    fn batch_closes_early_when_every_active_session_has_a_request_queued() {
+        let model = TestModel::new(true);
         let b = start(&model, cfg(8, 10_000, 64));
-        b.session_opened();
+        let (s1, s2, s3) = (b.session_opened(), b.session_opened(), b.session_opened());
         let t0 = Instant::now();
-        let one = b.submit(1, "flow", None).unwrap();
-        assert_eq!(one.blocking_recv().unwrap().result.unwrap().batch_size, 1);
-        assert!(
-            t0.elapsed() < Duration::from_secs(5),
-            "a lone session waited out the delay"
-        );
-        b.session_opened();
-        b.session_opened();
-        // Three sessions: two queued requests keep waiting, the third closes the batch.
-        let r1 = b.submit(2, "flow", None).unwrap();
-        let r2 = b.submit(3, "flow", None).unwrap();
+        // Only s1 has sent: its lone request does not wait for the two silent sessions.
+        let r1 = b.submit(1, "flow", None, Some(s1)).unwrap();
+        model.wait_entered(1);
+        // s2 and s3 send while the model is busy; all three are active now.
+        let r2 = b.submit(2, "flow", None, Some(s2)).unwrap();
+        let r3 = b.submit(3, "flow", None, Some(s3)).unwrap();
+        model.release();
+        assert_eq!(r1.blocking_recv().unwrap().result.unwrap().batch_size, 1);
+        // Two of three active sessions queued: the batch waits for s1, whose request closes it.
         std::thread::sleep(Duration::from_millis(50));
-        let r3 = b.submit(4, "flow", None).unwrap();
-        for rx in [r1, r2, r3] {
+        let r4 = b.submit(4, "flow", None, Some(s1)).unwrap();
+        for rx in [r2, r3, r4] {
             assert_eq!(rx.blocking_recv().unwrap().result.unwrap().batch_size, 3);
         }
-        assert!(t0.elapsed() < Duration::from_secs(5));
         // A session closing lets a batch that already has everyone else's request go.
-        let r4 = b.submit(5, "flow", None).unwrap();
-        let r5 = b.submit(6, "flow", None).unwrap();
+        let r5 = b.submit(5, "flow", None, Some(s1)).unwrap();
+        let r6 = b.submit(6, "flow", None, Some(s2)).unwrap();
         std::thread::sleep(Duration::from_millis(20));
-        b.session_closed();
-        for rx in [r4, r5] {
+        b.session_closed(s3);
+        for rx in [r5, r6] {
             assert_eq!(rx.blocking_recv().unwrap().result.unwrap().batch_size, 2);
         }
-        assert!(t0.elapsed() < Duration::from_secs(5));
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "waited out the delay: {:?}",
+            t0.elapsed()
+        );
+    }
+
+    #[test]
+    fn idle_sessions_are_not_waited_for() {
+        // A delay far beyond the test's patience: only the early-close rule can answer.
+        let model = TestModel::new(false);
+        let b = Arc::new(start(&model, cfg(8, 600_000, 64)));
+        let idle: Vec<SessionId> = (0..1000).map(|_| b.session_opened()).collect();
+        let robot = b.session_opened();
+        for k in 0..3u64 {
+            let rx = b.submit(10 + k, "flow", None, Some(robot)).unwrap();
+            let (tx, done) = std::sync::mpsc::channel();
+            std::thread::spawn(move || drop(tx.send(rx.blocking_recv())));
+            let d = done
+                .recv_timeout(Duration::from_secs(60))
+                .expect("the lone robot waited for 1000 idle sessions")
+                .unwrap();
+            assert_eq!(d.result.unwrap().batch_size, 1);
+        }
+        assert_eq!(b.sessions(), 1001);
+        for s in idle {
+            b.session_closed(s);
+        }
+        assert_eq!(b.sessions(), 1);
     }
 
     #[test]
     fn the_delay_window_opens_when_the_model_is_free() {
         let model = TestModel::new(true);
         let b = start(&model, cfg(8, 150, 64));
-        let first = b.submit(1, "flow", None).unwrap();
+        let first = b.submit(1, "flow", None, None).unwrap();
         model.wait_entered(1); // batch [1] is in the (held) model
-        let waited = b.submit(2, "flow", None).unwrap();
+        let waited = b.submit(2, "flow", None, None).unwrap();
         std::thread::sleep(Duration::from_millis(300)); // older than the delay by now
         model.release();
         first.blocking_recv().unwrap().result.unwrap();
         // A request arriving just after the model became free still joins request 2's batch.
         std::thread::sleep(Duration::from_millis(20));
-        let late = b.submit(3, "flow", None).unwrap();
+        let late = b.submit(3, "flow", None, None).unwrap();
         assert_eq!(
             waited.blocking_recv().unwrap().result.unwrap().batch_size,
             2
@@ -585,12 +666,12 @@ mod tests {
     fn full_queue_is_refused_at_once() {
         let model = TestModel::new(true);
         let b = start(&model, cfg(1, 0, 2));
-        let first = b.submit(1, "flow", None).unwrap();
+        let first = b.submit(1, "flow", None, None).unwrap();
         model.wait_entered(1); // request 1 is in the model, the queue is empty
-        let q1 = b.submit(2, "flow", None).unwrap();
-        let q2 = b.submit(3, "flow", None).unwrap();
+        let q1 = b.submit(2, "flow", None, None).unwrap();
+        let q2 = b.submit(3, "flow", None, None).unwrap();
         let t0 = Instant::now();
-        let err = b.submit(4, "flow", None).unwrap_err();
+        let err = b.submit(4, "flow", None, None).unwrap_err();
         assert!(t0.elapsed() < Duration::from_millis(100));
         assert_eq!(err.code, Code::ResourceExhausted);
         assert_eq!(b.depth(), 2);
@@ -605,13 +686,23 @@ mod tests {
     fn expired_deadline_is_answered_without_running() {
         let model = TestModel::new(true);
         let b = start(&model, cfg(1, 0, 8));
-        let first = b.submit(1, "flow", None).unwrap();
+        let first = b.submit(1, "flow", None, None).unwrap();
         model.wait_entered(1);
         let late = b
-            .submit(2, "flow", Some(Instant::now() + Duration::from_millis(5)))
+            .submit(
+                2,
+                "flow",
+                Some(Instant::now() + Duration::from_millis(5)),
+                None,
+            )
             .unwrap();
         let fine = b
-            .submit(3, "flow", Some(Instant::now() + Duration::from_secs(60)))
+            .submit(
+                3,
+                "flow",
+                Some(Instant::now() + Duration::from_secs(60)),
+                None,
+            )
             .unwrap();
         std::thread::sleep(Duration::from_millis(30));
         model.release();
@@ -631,17 +722,17 @@ mod tests {
     fn a_client_that_goes_away_is_not_run_and_frees_its_slot() {
         let model = TestModel::new(true);
         let b = start(&model, cfg(1, 0, 1));
-        let first = b.submit(1, "flow", None).unwrap();
+        let first = b.submit(1, "flow", None, None).unwrap();
         model.wait_entered(1);
-        let gone = b.submit(2, "flow", None).unwrap();
+        let gone = b.submit(2, "flow", None, None).unwrap();
         // Queue is full now...
         assert_eq!(
-            b.submit(9, "flow", None).unwrap_err().code,
+            b.submit(9, "flow", None, None).unwrap_err().code,
             Code::ResourceExhausted
         );
         drop(gone);
         // ...until the departed client's slot is reclaimed.
-        let next = b.submit(3, "flow", None).unwrap();
+        let next = b.submit(3, "flow", None, None).unwrap();
         model.release();
         assert!(first.blocking_recv().unwrap().result.is_ok());
         assert!(next.blocking_recv().unwrap().result.is_ok());
@@ -650,10 +741,10 @@ mod tests {
         // A client that leaves after queueing (without a full queue) is skipped too.
         let model = TestModel::new(true);
         let b = start(&model, cfg(1, 0, 8));
-        let first = b.submit(1, "flow", None).unwrap();
+        let first = b.submit(1, "flow", None, None).unwrap();
         model.wait_entered(1);
-        drop(b.submit(2, "flow", None).unwrap());
-        let last = b.submit(3, "flow", None).unwrap();
+        drop(b.submit(2, "flow", None, None).unwrap());
+        let last = b.submit(3, "flow", None, None).unwrap();
         model.release();
         first.blocking_recv().unwrap().result.unwrap();
         last.blocking_recv().unwrap().result.unwrap();
@@ -670,7 +761,11 @@ mod tests {
                 std::thread::spawn(move || {
                     for k in 0..25u64 {
                         let id = 1 + t * 100 + k;
-                        let d = b.submit(id, "flow", None).unwrap().blocking_recv().unwrap();
+                        let d = b
+                            .submit(id, "flow", None, None)
+                            .unwrap()
+                            .blocking_recv()
+                            .unwrap();
                         assert_eq!(d.result.unwrap().actions, vec![id as f32, id as f32 * 2.0]);
                     }
                 })
@@ -700,10 +795,10 @@ mod tests {
     fn per_row_errors_and_panics_stay_with_their_request() {
         let model = TestModel::new(true);
         let b = start(&model, cfg(4, 10_000, 8));
-        let ok = b.submit(5, "flow", None).unwrap();
-        let bad = b.submit(999, "flow", None).unwrap();
-        let ok2 = b.submit(6, "flow", None).unwrap();
-        let ok3 = b.submit(7, "flow", None).unwrap();
+        let ok = b.submit(5, "flow", None, None).unwrap();
+        let bad = b.submit(999, "flow", None, None).unwrap();
+        let ok2 = b.submit(6, "flow", None, None).unwrap();
+        let ok3 = b.submit(7, "flow", None, None).unwrap();
         model.release();
         assert_eq!(ok.blocking_recv().unwrap().result.unwrap().actions[0], 5.0);
         assert_eq!(
@@ -718,13 +813,13 @@ mod tests {
             ..Arc::try_unwrap(TestModel::new(false)).ok().unwrap()
         });
         let b = start(&model, cfg(1, 0, 8));
-        let boom = b.submit(13, "flow", None).unwrap();
+        let boom = b.submit(13, "flow", None, None).unwrap();
         assert_eq!(
             boom.blocking_recv().unwrap().result.unwrap_err().code,
             Code::Internal
         );
         // The model thread survived the panic.
-        let after = b.submit(14, "flow", None).unwrap();
+        let after = b.submit(14, "flow", None, None).unwrap();
         assert_eq!(
             after.blocking_recv().unwrap().result.unwrap().actions[0],
             14.0
@@ -736,7 +831,7 @@ mod tests {
         let model = TestModel::new(true);
         let b = start(&model, cfg(2, 0, 8));
         let rxs: Vec<_> = (1..=5)
-            .map(|i| b.submit(i, "flow", None).unwrap())
+            .map(|i| b.submit(i, "flow", None, None).unwrap())
             .collect();
         let released = Arc::new(AtomicBool::new(false));
         let (m2, r2) = (model.clone(), released.clone());
@@ -751,7 +846,7 @@ mod tests {
             assert!(rx.blocking_recv().unwrap().result.is_ok());
         }
         assert_eq!(
-            b.submit(6, "flow", None).unwrap_err().code,
+            b.submit(6, "flow", None, None).unwrap_err().code,
             Code::Unavailable
         );
         releaser.join().unwrap();

@@ -6,10 +6,14 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
-use futures::{Stream, StreamExt};
+use axum::http;
+use futures::{FutureExt, Stream, StreamExt};
+use tokio::sync::watch;
 use tonic::metadata::MetadataMap;
 use tonic::{Request, Response, Status, Streaming};
 
+use super::batcher::SessionId;
+use super::error::ServeError;
 use super::metrics::Transport;
 use super::model::PolicyModel;
 use super::pb;
@@ -43,17 +47,126 @@ fn transport_deadline(md: &MetadataMap, received: Instant) -> Option<Instant> {
     pipeline::parse_grpc_timeout(v).map(|d| received + d)
 }
 
-/// Keeps the open-streams gauge right however the stream ends.
-struct StreamGuard<M: PolicyModel>(Arc<AppState<M>>);
+/// Prost reports a message that does not decode as INTERNAL (gRPC's status-code guide says so);
+/// here INTERNAL is kept for failures of the server itself, and bytes that are not the schema's
+/// are the client's: INVALID_ARGUMENT. Recognised by prost's own message prefix.
+fn is_decode_error(status: &Status) -> bool {
+    status.code() == tonic::Code::Internal
+        && status
+            .message()
+            .starts_with("failed to decode Protobuf message")
+}
+
+fn as_invalid_argument(status: Status) -> Status {
+    if is_decode_error(&status) {
+        Status::invalid_argument(format!(
+            "the request is not a valid protobuf message of this schema ({})",
+            status.message()
+        ))
+    } else {
+        status
+    }
+}
+
+/// Response map for the gRPC server: a unary call whose request did not decode is answered
+/// (trailers-only, status in the headers) before any handler runs; its INTERNAL becomes
+/// INVALID_ARGUMENT. Streams map theirs in `inbound_events`.
+pub fn decode_error_is_invalid_argument<B>(mut response: http::Response<B>) -> http::Response<B> {
+    if let Some(status) = Status::from_header_map(response.headers()) {
+        if is_decode_error(&status) {
+            let fixed = as_invalid_argument(status);
+            let headers = response.headers_mut();
+            headers.remove("grpc-message");
+            if fixed.add_header(headers).is_err() {
+                tracing::debug!("could not rewrite a decode error's status");
+            }
+        }
+    }
+    response
+}
+
+/// Keeps the open-streams gauge and the batcher's session list right however the stream ends.
+struct StreamGuard<M: PolicyModel>(Arc<AppState<M>>, SessionId);
 
 impl<M: PolicyModel> Drop for StreamGuard<M> {
     fn drop(&mut self) {
-        self.0.session_closed(Transport::Grpc);
+        self.0.session_closed(Transport::Grpc, self.1);
     }
 }
 
 type ResponseStream =
     Pin<Box<dyn Stream<Item = Result<pb::InferResponse, Status>> + Send + 'static>>;
+
+/// Requests found already received when shutdown begins that are answered UNAVAILABLE (at most;
+/// anything beyond is covered by the stream's closing UNAVAILABLE status).
+const REFUSED_AT_SHUTDOWN: usize = 64;
+
+/// What the request side of a stream yields, in order.
+enum Inbound {
+    Run(pb::InferRequest),
+    /// Had arrived when shutdown began: answered UNAVAILABLE without running.
+    Refuse(pb::InferRequest),
+    /// The stream ends with this status.
+    End(Status),
+}
+
+enum Reader {
+    Reading(Streaming<pb::InferRequest>, watch::Receiver<bool>),
+    Draining(Streaming<pb::InferRequest>, usize),
+    Done,
+}
+
+/// The requests of a stream until shutdown; then the ones already received (refused, not
+/// dropped), then an UNAVAILABLE end so the client knows nothing else will be answered.
+fn inbound_events(
+    inbound: Streaming<pb::InferRequest>,
+    stop: watch::Receiver<bool>,
+) -> impl Stream<Item = Inbound> + Send {
+    futures::stream::unfold(Reader::Reading(inbound, stop), |reader| async move {
+        match reader {
+            Reader::Done => None,
+            Reader::Reading(mut inbound, mut stop) => {
+                let item = tokio::select! {
+                    // Shutdown first, so a client that keeps sending cannot hold the stream open.
+                    biased;
+                    _ = stop.wait_for(|s| *s) => None,
+                    item = inbound.next() => Some(item),
+                };
+                match item {
+                    None => drain(inbound, REFUSED_AT_SHUTDOWN),
+                    Some(None) => None,
+                    Some(Some(Ok(req))) => {
+                        Some((Inbound::Run(req), Reader::Reading(inbound, stop)))
+                    }
+                    // A frame that does not decode (or is over the size limit) ends the stream
+                    // with its status; the process serves on.
+                    Some(Some(Err(status))) => {
+                        Some((Inbound::End(as_invalid_argument(status)), Reader::Done))
+                    }
+                }
+            }
+            Reader::Draining(inbound, left) => drain(inbound, left),
+        }
+    })
+}
+
+fn drain(mut inbound: Streaming<pb::InferRequest>, left: usize) -> Option<(Inbound, Reader)> {
+    let end = || {
+        Inbound::End(Status::unavailable(
+            "server is shutting down; requests not answered on this stream were not run",
+        ))
+    };
+    if left == 0 {
+        return Some((end(), Reader::Done));
+    }
+    match inbound.next().now_or_never() {
+        Some(Some(Ok(req))) => Some((Inbound::Refuse(req), Reader::Draining(inbound, left - 1))),
+        // The client had finished sending: everything it sent is answered.
+        Some(None) => None,
+        Some(Some(Err(status))) => Some((Inbound::End(status), Reader::Done)),
+        None => Some((end(), Reader::Done)),
+    }
+}
 
 #[tonic::async_trait]
 impl<M: PolicyModel> PolicyService for GrpcPolicy<M> {
@@ -65,31 +178,40 @@ impl<M: PolicyModel> PolicyService for GrpcPolicy<M> {
     ) -> Result<Response<ResponseStream>, Status> {
         let inbound = request.into_inner();
         let state = self.state.clone();
-        state.session_opened(Transport::Grpc);
-        let guard = StreamGuard(state.clone());
+        let session = state.session_opened(Transport::Grpc);
+        let guard = StreamGuard(state.clone(), session);
 
-        // On shutdown the stream stops reading new requests; those already read are answered.
-        let mut stop = state.stop_streams.clone();
-        let stopped = async move {
-            let _ = stop.wait_for(|s| *s).await;
-        };
+        let stop = state.stop_streams.clone();
         let model_id = state.model.metadata().model_id.clone();
-        let answers = inbound
-            .take_until(stopped)
-            .map(move |item| {
+        let answers = inbound_events(inbound, stop)
+            .map(move |event| {
                 let state = state.clone();
                 let model_id = model_id.clone();
                 async move {
-                    match item {
-                        Ok(req) => {
+                    match event {
+                        Inbound::Run(req) => {
                             let received = Instant::now();
-                            let answer =
-                                pipeline::infer(&state, req, Transport::Grpc, received, None).await;
+                            let answer = pipeline::infer(
+                                &state,
+                                req,
+                                Transport::Grpc,
+                                received,
+                                None,
+                                Some(session),
+                            )
+                            .await;
                             Ok(answer.to_pb(&model_id))
                         }
-                        // A frame that does not decode (or is over the size limit) ends the stream
-                        // with its status; the process serves on.
-                        Err(status) => Err(status),
+                        Inbound::Refuse(req) => {
+                            let answer = pipeline::refuse(
+                                &state,
+                                req,
+                                Transport::Grpc,
+                                ServeError::unavailable("server is shutting down; request not run"),
+                            );
+                            Ok(answer.to_pb(&model_id))
+                        }
+                        Inbound::End(status) => Err(status),
                     }
                 }
             })
@@ -111,13 +233,14 @@ impl<M: PolicyModel> PolicyService for GrpcPolicy<M> {
     ) -> Result<Response<pb::InferResponse>, Status> {
         let received = Instant::now();
         let deadline = transport_deadline(request.metadata(), received);
-        let _session = self.state.batcher.unary_session();
+        let session = self.state.batcher.unary_session();
         let answer = pipeline::infer(
             &self.state,
             request.into_inner(),
             Transport::Grpc,
             received,
             deadline,
+            Some(session.id()),
         )
         .await;
         match answer.result {

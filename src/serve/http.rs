@@ -3,34 +3,94 @@
 
 use std::collections::HashMap;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
-use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, State};
+use axum::body::Body;
+use axum::extract::State;
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
 use base64::Engine as _;
+use futures::StreamExt;
 use serde::{Deserialize, Serialize};
 
-use super::error::ServeError;
+use super::error::{echo, echo_up_to, ServeError};
 use super::metrics::Transport;
 use super::model::PolicyModel;
 use super::pb;
 use super::pipeline::{self, AppState};
 
 pub fn router<M: PolicyModel>(state: Arc<AppState<M>>) -> Router {
-    // Base64 inflates by 4/3; JSON adds a little.
-    let body_limit = state.max_message_bytes() / 3 * 4 + 64 * 1024;
     Router::new()
         .route("/healthz", get(healthz::<M>))
         .route("/readyz", get(readyz::<M>))
         .route("/metrics", get(metrics::<M>))
         .route("/v1/metadata", get(metadata::<M>))
         .route("/v1/infer", post(infer::<M>))
-        .layer(DefaultBodyLimit::max(body_limit))
         .with_state(state)
+}
+
+/// Largest `/v1/infer` body: the message limit, inflated by base64 (4/3) plus room for the JSON.
+fn body_limit(max_message_bytes: usize) -> usize {
+    max_message_bytes / 3 * 4 + 64 * 1024
+}
+
+/// Reads the whole body within the limit and the read timeout; the error is the response to send.
+async fn read_body(
+    headers: &HeaderMap,
+    body: Body,
+    limit: usize,
+    timeout: Duration,
+) -> Result<Vec<u8>, Response> {
+    let too_long = || {
+        plain_error(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "OUT_OF_RANGE",
+            format!("request body is over the {limit}-byte limit"),
+        )
+    };
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > limit as u64) {
+        return Err(too_long());
+    }
+    let read = async {
+        let mut out = Vec::with_capacity(declared.map_or(0, |n| n as usize));
+        let mut stream = body.into_data_stream();
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk.map_err(|_| {
+                plain_error(
+                    StatusCode::BAD_REQUEST,
+                    "INVALID_ARGUMENT",
+                    "request body could not be read".into(),
+                )
+            })?;
+            if out.len() + chunk.len() > limit {
+                return Err(too_long());
+            }
+            out.extend_from_slice(&chunk);
+        }
+        Ok(out)
+    };
+    match tokio::time::timeout(timeout, read).await {
+        Ok(r) => r,
+        Err(_) => Err(plain_error(
+            StatusCode::REQUEST_TIMEOUT,
+            "DEADLINE_EXCEEDED",
+            format!(
+                "request body not received within {} s",
+                timeout.as_secs_f64()
+            ),
+        )),
+    }
+}
+
+fn plain_error(status: StatusCode, code: &str, message: String) -> Response {
+    let body = serde_json::json!({ "error": { "code": code, "message": message } });
+    (status, Json(body)).into_response()
 }
 
 fn auth_header(headers: &HeaderMap) -> Option<&[u8]> {
@@ -161,22 +221,23 @@ pub fn to_request(j: JsonRequest) -> Result<pb::InferRequest, ServeError> {
     }
     let mut images = HashMap::new();
     for (name, img) in j.images {
+        let shown = echo(&name);
         let data = match (img.encoded, img.data) {
             (Some(enc), None) if img.height.is_none() && img.width.is_none() => {
-                pb::image::Data::Encoded(b64(&format!("images.{name}.encoded"), &enc)?)
+                pb::image::Data::Encoded(b64(&format!("images.{shown}.encoded"), &enc)?)
             }
             (None, Some(raw)) => pb::image::Data::Raw(pb::RawImage {
                 height: img.height.ok_or_else(|| {
-                    ServeError::invalid(format!("images.{name}: raw data needs height"))
+                    ServeError::invalid(format!("images.{shown}: raw data needs height"))
                 })?,
                 width: img.width.ok_or_else(|| {
-                    ServeError::invalid(format!("images.{name}: raw data needs width"))
+                    ServeError::invalid(format!("images.{shown}: raw data needs width"))
                 })?,
-                data: b64(&format!("images.{name}.data"), &raw)?,
+                data: b64(&format!("images.{shown}.data"), &raw)?,
             }),
             _ => {
                 return Err(ServeError::invalid(format!(
-                    "images.{name} must have either `encoded` or `height`+`width`+`data`"
+                    "images.{shown} must have either `encoded` or `height`+`width`+`data`"
                 )))
             }
         };
@@ -210,15 +271,25 @@ fn error_response(e: &ServeError) -> Response {
 async fn infer<M: PolicyModel>(
     State(state): State<Arc<AppState<M>>>,
     headers: HeaderMap,
-    body: Bytes,
+    body: Body,
 ) -> Response {
     let received = Instant::now();
+    // The key is checked on the headers alone: an unauthenticated client gets its 401 before
+    // any of its body is read.
     if !state.auth.check(auth_header(&headers)) {
         return unauthorized();
     }
+    let limit = body_limit(state.max_message_bytes());
+    let body = match read_body(&headers, body, limit, state.limits.body_read_timeout).await {
+        Ok(b) => b,
+        Err(response) => return response,
+    };
     let parsed = serde_json::from_slice::<JsonRequest>(&body)
         .map_err(|e| {
-            ServeError::invalid(format!("request body is not valid JSON for /v1/infer: {e}"))
+            ServeError::invalid(format!(
+                "request body is not valid JSON for /v1/infer: {}",
+                echo_up_to(&e.to_string(), 256)
+            ))
         })
         .and_then(to_request);
     let req = match parsed {
@@ -233,8 +304,16 @@ async fn infer<M: PolicyModel>(
             return error_response(&e);
         }
     };
-    let _session = state.batcher.unary_session();
-    let answer = pipeline::infer(&state, req, Transport::Http, received, None).await;
+    let session = state.batcher.unary_session();
+    let answer = pipeline::infer(
+        &state,
+        req,
+        Transport::Http,
+        received,
+        None,
+        Some(session.id()),
+    )
+    .await;
     match answer.result {
         Ok(r) => {
             let t = answer.timings;

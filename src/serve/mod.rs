@@ -11,10 +11,13 @@
 
 pub mod auth;
 pub mod batcher;
+pub mod conn;
+pub mod decode_budget;
 pub mod error;
 pub mod grpc;
 pub mod http;
 pub mod loadgen;
+pub mod logging;
 pub mod metrics;
 pub mod model;
 pub mod msgpack_numpy;
@@ -34,7 +37,6 @@ pub mod pb {
         tonic::include_file_descriptor_set!("imle_vla_v1_descriptor");
 }
 
-use std::future::IntoFuture;
 use std::net::{IpAddr, Ipv4Addr, SocketAddr};
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -84,6 +86,12 @@ pub struct ServeConfig {
     pub drain_delay: Duration,
     /// Longest wait for in-flight work at shutdown.
     pub shutdown_grace: Duration,
+    /// Most open connections on each of the HTTP and websocket ports (websocket sessions count).
+    pub max_connections: usize,
+    /// Longest wait for an HTTP request's headers (also how long a kept-alive connection may idle).
+    pub header_read_timeout: Duration,
+    /// Most concurrent streams (RPCs) on one gRPC connection.
+    pub max_streams_per_connection: u32,
 }
 
 impl Default for ServeConfig {
@@ -100,6 +108,9 @@ impl Default for ServeConfig {
             tls: None,
             drain_delay: Duration::ZERO,
             shutdown_grace: Duration::from_secs(30),
+            max_connections: 1024,
+            header_read_timeout: Duration::from_secs(10),
+            max_streams_per_connection: 256,
         }
     }
 }
@@ -131,6 +142,10 @@ impl Sessions {
     pub fn enter(&self) -> SessionGuard {
         self.0.send_modify(|n| *n += 1);
         SessionGuard(self.0.clone())
+    }
+    /// Sessions open now.
+    pub fn count(&self) -> usize {
+        *self.0.borrow()
     }
     async fn idle(&self) {
         let mut rx = self.0.subscribe();
@@ -221,29 +236,22 @@ async fn bind(host: IpAddr, port: u16, what: &str) -> anyhow::Result<TcpListener
 
 type ServeTask = JoinHandle<std::io::Result<()>>;
 
-fn spawn_axum(
+fn spawn_http(
     listener: TcpListener,
     app: axum::Router,
     tls: Option<Arc<tokio_rustls::rustls::ServerConfig>>,
+    limits: conn::ConnLimits,
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<ServeTask> {
     Ok(match tls {
         None => {
             // Small request/response frames: Nagle's algorithm would add delay.
             let listener = listener.tap_io(|tcp| drop(tcp.set_nodelay(true)));
-            tokio::spawn(
-                axum::serve(listener, app)
-                    .with_graceful_shutdown(stop)
-                    .into_future(),
-            )
+            tokio::spawn(conn::serve(listener, app, limits, stop))
         }
         Some(cfg) => {
             let listener = tls::TlsListener::new(listener, cfg)?;
-            tokio::spawn(
-                axum::serve(listener, app)
-                    .with_graceful_shutdown(stop)
-                    .into_future(),
-            )
+            tokio::spawn(conn::serve(listener, app, limits, stop))
         }
     })
 }
@@ -253,6 +261,11 @@ pub async fn start<M: PolicyModel>(
     config: ServeConfig,
     model: Arc<M>,
 ) -> anyhow::Result<ServerHandle<M>> {
+    // An empty key (`--api-key "$KEY"` with KEY unset) must not quietly turn authentication off.
+    anyhow::ensure!(
+        config.api_key.as_ref().is_none_or(|k| !k.trim().is_empty()),
+        "the API key is empty; give a non-empty key or none"
+    );
     let grpc_listener = bind(config.host, config.grpc_port, "gRPC").await?;
     let http_listener = bind(config.host, config.http_port, "HTTP").await?;
     let ws_listener = bind(config.host, config.ws_port, "websocket").await?;
@@ -298,7 +311,13 @@ pub async fn start<M: PolicyModel>(
     };
 
     // gRPC.
-    let mut builder = tonic::transport::Server::builder();
+    // A robot needs one stream; the cap stops one connection from opening thousands that the
+    // batcher and the open-streams gauge would then have to track.
+    let mut builder = tonic::transport::Server::builder()
+        .max_concurrent_streams(Some(config.max_streams_per_connection.max(1)))
+        .layer(tower::util::MapResponseLayer::new(
+            grpc::decode_error_is_invalid_argument,
+        ));
     if let Some(tls) = &config.tls {
         let cert =
             std::fs::read(&tls.cert).with_context(|| format!("reading {}", tls.cert.display()))?;
@@ -336,18 +355,24 @@ pub async fn start<M: PolicyModel>(
     // HTTP and the openpi websocket, plain or over rustls.
     let rustls_config = config.tls.as_ref().map(tls::server_config).transpose()?;
     let http_app = http::router(state.clone());
-    let http_task = spawn_axum(
+    let limits = conn::ConnLimits {
+        max_connections: config.max_connections,
+        header_read_timeout: config.header_read_timeout,
+    };
+    let http_task = spawn_http(
         http_listener,
         http_app,
         rustls_config.clone(),
+        limits.clone(),
         stopped(&servers_stop_rx),
     )?;
     let sessions = Sessions::new();
-    let ws_app = openpi_ws::router(state.clone(), sessions.clone());
-    let ws_task = spawn_axum(
+    let ws_app = openpi_ws::router(state.clone(), sessions.clone(), config.max_connections);
+    let ws_task = spawn_http(
         ws_listener,
         ws_app,
         rustls_config,
+        limits,
         stopped(&servers_stop_rx),
     )?;
 

@@ -9,6 +9,8 @@ use std::collections::BTreeMap;
 
 use rmpv::Value;
 
+use super::error::echo;
+
 /// Deepest nesting accepted, so hostile input cannot exhaust the stack.
 const MAX_DEPTH: usize = 16;
 
@@ -75,11 +77,14 @@ fn flatten(
             Value::Map(inner) if is_tagged(&inner, "__ndarray__") => {
                 out.insert(
                     full,
-                    Item::Array(ndarray(inner).map_err(|e| format!("'{key}': {e}"))?),
+                    Item::Array(ndarray(inner).map_err(|e| format!("'{}': {e}", echo(key)))?),
                 );
             }
             Value::Map(inner) if is_tagged(&inner, "__npgeneric__") => {
-                out.insert(full, npgeneric(inner).map_err(|e| format!("'{key}': {e}"))?);
+                out.insert(
+                    full,
+                    npgeneric(inner).map_err(|e| format!("'{}': {e}", echo(key)))?,
+                );
             }
             Value::Map(inner) => flatten(&full, inner, out)?,
             other => {
@@ -155,11 +160,12 @@ fn ndarray(entries: Vec<(Value, Value)>) -> Result<NdArray, String> {
         Some(Value::Binary(b)) => b,
         _ => return Err("ndarray without binary data".into()),
     };
-    if count.checked_mul(width) != Some(data.len()) {
+    let need = count.checked_mul(width).ok_or("shape overflows")?;
+    if need != data.len() {
         return Err(format!(
-            "ndarray data has {} bytes; shape {shape:?} of {dtype} needs {}",
+            "ndarray data has {} bytes; shape {shape:?} of {} needs {need}",
             data.len(),
-            count * width
+            echo(&dtype),
         ));
     }
     Ok(NdArray { dtype, shape, data })
@@ -184,14 +190,14 @@ fn npgeneric(entries: Vec<(Value, Value)>) -> Result<Item, String> {
 fn dtype_width(dtype: &str) -> Result<usize, String> {
     let body = dtype.trim_start_matches(['<', '|', '=']);
     if dtype.starts_with('>') {
-        return Err(format!("big-endian dtype {dtype} is not supported"));
+        return Err(format!("big-endian dtype {} is not supported", echo(dtype)));
     }
     match body {
         "u1" | "i1" | "b1" => Ok(1),
         "u2" | "i2" | "f2" => Ok(2),
         "u4" | "i4" | "f4" => Ok(4),
         "u8" | "i8" | "f8" => Ok(8),
-        _ => Err(format!("unsupported dtype {dtype}")),
+        _ => Err(format!("unsupported dtype {}", echo(dtype))),
     }
 }
 

@@ -22,8 +22,10 @@ use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{any, get};
 use axum::Router;
+use futures::FutureExt;
 use rmpv::Value;
 
+use super::batcher::SessionId;
 use super::error::ServeError;
 use super::metrics::Transport;
 use super::model::PolicyModel;
@@ -37,6 +39,8 @@ use crate::engine::ModelMetadata;
 const CLOSE_INTERNAL_ERROR: u16 = 1011;
 /// Close code when the server goes away (shutdown).
 const CLOSE_GOING_AWAY: u16 = 1001;
+/// Close code for a frame over the size limit (RFC 6455 "message too big").
+const CLOSE_TOO_BIG: u16 = 1009;
 
 /// How one robot family names its observation: (openpi key, model camera slot), and the keys
 /// whose values are concatenated into the state vector.
@@ -257,15 +261,60 @@ fn result_frame(
     ]))
 }
 
-pub fn router<M: PolicyModel>(state: Arc<AppState<M>>, sessions: Sessions) -> Router {
+/// What the websocket port's handlers share.
+pub struct WsState<M: PolicyModel> {
+    state: Arc<AppState<M>>,
+    sessions: Sessions,
+    max_sessions: usize,
+}
+
+impl<M: PolicyModel> Clone for WsState<M> {
+    fn clone(&self) -> Self {
+        Self {
+            state: self.state.clone(),
+            sessions: self.sessions.clone(),
+            max_sessions: self.max_sessions,
+        }
+    }
+}
+
+pub fn router<M: PolicyModel>(
+    state: Arc<AppState<M>>,
+    sessions: Sessions,
+    max_sessions: usize,
+) -> Router {
     Router::new()
-        .route("/healthz", get(|| async { "OK\n" }))
+        .route("/healthz", get(healthz::<M>))
         .fallback(any(upgrade::<M>))
-        .with_state((state, sessions))
+        .with_state(WsState {
+            state,
+            sessions,
+            max_sessions,
+        })
+}
+
+/// Liveness on this port, under the same `--protect-health` rule as the HTTP port's.
+async fn healthz<M: PolicyModel>(State(ws): State<WsState<M>>, headers: HeaderMap) -> Response {
+    if !ws
+        .state
+        .auth
+        .check_health(headers.get(header::AUTHORIZATION).map(|v| v.as_bytes()))
+    {
+        return (
+            StatusCode::UNAUTHORIZED,
+            "missing or wrong API key (Authorization: Api-Key <key>)\n",
+        )
+            .into_response();
+    }
+    "OK\n".into_response()
 }
 
 async fn upgrade<M: PolicyModel>(
-    State((state, sessions)): State<(Arc<AppState<M>>, Sessions)>,
+    State(WsState {
+        state,
+        sessions,
+        max_sessions,
+    }): State<WsState<M>>,
     headers: HeaderMap,
     ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Response {
@@ -291,6 +340,15 @@ async fn upgrade<M: PolicyModel>(
     if !state.is_ready() {
         return (StatusCode::SERVICE_UNAVAILABLE, "not ready\n").into_response();
     }
+    // An upgraded connection leaves the HTTP server's connection count, so sessions have their
+    // own cap (the same number).
+    if sessions.count() >= max_sessions {
+        return (
+            StatusCode::SERVICE_UNAVAILABLE,
+            format!("too many websocket sessions (limit {max_sessions}); retry later\n"),
+        )
+            .into_response();
+    }
     let limit = state.max_message_bytes();
     let guard = sessions.enter();
     ws.max_message_size(limit)
@@ -302,14 +360,14 @@ async fn upgrade<M: PolicyModel>(
 }
 
 async fn session<M: PolicyModel>(mut socket: WebSocket, state: Arc<AppState<M>>) {
-    state.session_opened(Transport::Websocket);
-    struct Closed<'a, M: PolicyModel>(&'a AppState<M>);
+    let id = state.session_opened(Transport::Websocket);
+    struct Closed<'a, M: PolicyModel>(&'a AppState<M>, SessionId);
     impl<M: PolicyModel> Drop for Closed<'_, M> {
         fn drop(&mut self) {
-            self.0.session_closed(Transport::Websocket);
+            self.0.session_closed(Transport::Websocket, self.1);
         }
     }
-    let _closed = Closed(&state);
+    let _closed = Closed(&state, id);
 
     if socket
         .send(Message::Binary(metadata_frame(&state).into()))
@@ -322,13 +380,20 @@ async fn session<M: PolicyModel>(mut socket: WebSocket, state: Arc<AppState<M>>)
     let mut stop = state.stop_streams.clone();
     loop {
         let msg = tokio::select! {
-            m = socket.recv() => Some(m),
+            // Shutdown first: a session that keeps sending must still stop.
+            biased;
             r = stop.wait_for(|s| *s) => {
                 drop(r);
                 None
             }
+            m = socket.recv() => Some(m),
         };
         let Some(msg) = msg else {
+            // A request that already arrived is failed explicitly, never dropped in silence.
+            if let Some(Some(Ok(Message::Binary(_)))) = socket.recv().now_or_never() {
+                let e = ServeError::unavailable("server is shutting down; request not run");
+                let _ = socket.send(Message::Text(e.to_string().into())).await;
+            }
             let frame = CloseFrame {
                 code: CLOSE_GOING_AWAY,
                 reason: "server shutting down".into(),
@@ -338,7 +403,13 @@ async fn session<M: PolicyModel>(mut socket: WebSocket, state: Arc<AppState<M>>)
         };
         let start = Instant::now();
         let bytes = match msg {
-            None | Some(Err(_)) | Some(Ok(Message::Close(_))) => return,
+            Some(Err(e)) => {
+                if is_too_big(&e) {
+                    too_big(&mut socket, state.max_message_bytes()).await;
+                }
+                return;
+            }
+            None | Some(Ok(Message::Close(_))) => return,
             Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
             Some(Ok(Message::Text(_))) => {
                 fail(
@@ -366,7 +437,8 @@ async fn session<M: PolicyModel>(mut socket: WebSocket, state: Arc<AppState<M>>)
                 return;
             }
         };
-        let answer = pipeline::infer(&state, req, Transport::Websocket, start, None).await;
+        let answer =
+            pipeline::infer(&state, req, Transport::Websocket, start, None, Some(id)).await;
         let r = match answer.result {
             Ok(r) => r,
             Err(e) => {
@@ -389,6 +461,31 @@ async fn session<M: PolicyModel>(mut socket: WebSocket, state: Arc<AppState<M>>)
         }
         prev_total_ms = Some(start.elapsed().as_secs_f64() * 1e3);
     }
+}
+
+/// Whether a receive failed because a frame or message was over the size limit.
+fn is_too_big(e: &axum::Error) -> bool {
+    std::error::Error::source(e)
+        .and_then(|s| s.downcast_ref::<tungstenite::Error>())
+        .is_some_and(|t| matches!(t, tungstenite::Error::Capacity(_)))
+}
+
+/// A frame over `--max-message-bytes`: the error text, then close 1009. The rest of the frame is
+/// still on its way; it is read and discarded (bounded in time) so the client sees the close
+/// instead of a reset connection.
+async fn too_big(socket: &mut WebSocket, limit: usize) {
+    let e = ServeError::new(
+        tonic::Code::OutOfRange,
+        format!("frame over the {limit}-byte message limit (--max-message-bytes)"),
+    );
+    let _ = socket.send(Message::Text(e.to_string().into())).await;
+    let frame = CloseFrame {
+        code: CLOSE_TOO_BIG,
+        reason: "message too big; error text in previous frame".into(),
+    };
+    let _ = socket.send(Message::Close(Some(frame))).await;
+    let drain = async { while let Some(Ok(_)) = socket.recv().await {} };
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(5), drain).await;
 }
 
 /// openpi's error convention: the text as a text frame, then close 1011.

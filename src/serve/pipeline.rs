@@ -9,7 +9,8 @@ use tokio::sync::watch;
 use tonic::Code;
 
 use super::auth::Auth;
-use super::batcher::Batcher;
+use super::batcher::{Batcher, SessionId};
+use super::decode_budget::{self, DecodeBudget};
 use super::error::ServeError;
 use super::metrics::{Metrics, Transport};
 use super::model::PolicyModel;
@@ -24,6 +25,8 @@ pub struct AppState<M: PolicyModel> {
     pub metrics: Arc<Metrics>,
     pub limits: Limits,
     pub auth: Auth,
+    /// Pixels of encoded images being decoded, over all requests.
+    pub decode: DecodeBudget,
     ready: AtomicBool,
     draining: AtomicBool,
     /// Flips to true when streams must stop taking requests (after in-flight ones are answered).
@@ -43,6 +46,7 @@ impl<M: PolicyModel> AppState<M> {
             model,
             batcher,
             metrics,
+            decode: DecodeBudget::new(limits.max_decode_pixels),
             limits,
             auth,
             ready: AtomicBool::new(false),
@@ -68,14 +72,14 @@ impl<M: PolicyModel> AppState<M> {
 
     /// A streaming session (gRPC `Infer` stream or websocket) opened: counted in metrics and by
     /// the batcher's early-close rule.
-    pub fn session_opened(&self, transport: Transport) {
+    pub fn session_opened(&self, transport: Transport) -> SessionId {
         self.metrics.stream_opened(transport);
-        self.batcher.session_opened();
+        self.batcher.session_opened()
     }
 
-    pub fn session_closed(&self, transport: Transport) {
+    pub fn session_closed(&self, transport: Transport, id: SessionId) {
         self.metrics.stream_closed(transport);
-        self.batcher.session_closed();
+        self.batcher.session_closed(id);
     }
 
     pub fn max_message_bytes(&self) -> usize {
@@ -212,13 +216,15 @@ pub fn metric_head(requested: &str, meta: &crate::engine::ModelMetadata) -> Stri
 
 /// Run one request through validation, preparation and the batcher. `received` is when the
 /// transport got it; `transport_deadline` is a deadline the transport itself carries (gRPC's
-/// `grpc-timeout`), combined with the request's own.
+/// `grpc-timeout`), combined with the request's own; `session` is the stream or unary call it
+/// came from (the batcher waits only for sessions that send).
 pub async fn infer<M: PolicyModel>(
     state: &Arc<AppState<M>>,
     req: pb::InferRequest,
     transport: Transport,
     received: Instant,
     transport_deadline: Option<Instant>,
+    session: Option<SessionId>,
 ) -> Answer {
     let request_id = req.request_id.clone();
     let mut acct = Accounting {
@@ -229,14 +235,23 @@ pub async fn infer<M: PolicyModel>(
         done: false,
     };
     let mut timings = Timings::default();
-    let result = run(state, req, received, transport_deadline, &mut timings).await;
+    let result = run(
+        state,
+        req,
+        received,
+        transport_deadline,
+        session,
+        &mut timings,
+    )
+    .await;
     timings.total_s = received.elapsed().as_secs_f64();
     let status = match &result {
         Ok(_) => "OK",
         Err(e) => e.code_name(),
     };
     if let Err(e) = &result {
-        tracing::debug!(request_id = %request_id, transport = transport.as_str(), code = status, error = %e.message, "request failed");
+        // Debug formatting quotes and escapes: a client's newline cannot forge a log line.
+        tracing::debug!(request_id = ?request_id, transport = transport.as_str(), code = status, error = ?e.message, "request failed");
     }
     acct.finish(status);
     Answer {
@@ -247,11 +262,31 @@ pub async fn infer<M: PolicyModel>(
     }
 }
 
+/// An answer for a request that is not run (shutdown), accounted like any other.
+pub fn refuse<M: PolicyModel>(
+    state: &Arc<AppState<M>>,
+    req: pb::InferRequest,
+    transport: Transport,
+    error: ServeError,
+) -> Answer {
+    let head = metric_head(&req.head, state.model.metadata());
+    state
+        .metrics
+        .request_finished(&head, transport, error.code_name(), Duration::ZERO);
+    Answer {
+        request_id: req.request_id,
+        head,
+        result: Err(error),
+        timings: Timings::default(),
+    }
+}
+
 async fn run<M: PolicyModel>(
     state: &Arc<AppState<M>>,
     req: pb::InferRequest,
     received: Instant,
     transport_deadline: Option<Instant>,
+    session: Option<SessionId>,
     timings: &mut Timings,
 ) -> Result<InferResult, ServeError> {
     if !state.is_warm() {
@@ -266,17 +301,20 @@ async fn run<M: PolicyModel>(
     };
     let head = v.head.clone();
     let model = state.model.clone();
+    let pixels = decode_budget::encoded_pixels(v.obs.images.values());
+    let decoding = state.decode.acquire(pixels).await;
     // Decoding and resizing are CPU work: keep them off the async workers.
     let prepared = tokio::task::spawn_blocking(move || model.prepare(&v.obs, &v.params))
         .await
         .map_err(|_| ServeError::internal("request preparation failed"))??;
+    drop(decoding);
     if deadline.is_some_and(|d| d <= Instant::now()) {
         return Err(ServeError::new(
             Code::DeadlineExceeded,
             "deadline passed during preprocessing; not run",
         ));
     }
-    let rx = state.batcher.submit(prepared, &head, deadline)?;
+    let rx = state.batcher.submit(prepared, &head, deadline, session)?;
     let done = rx
         .await
         .map_err(|_| ServeError::internal("the model thread dropped the request"))?;

@@ -5,9 +5,11 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use super::error::ServeError;
+use super::error::{echo, echo_list, ServeError};
 use super::pb;
-use crate::engine::{ImageData, InferParams, ModelMetadata, NoiseSource, Observation};
+use crate::engine::{
+    ImageData, InferParams, ModelMetadata, NoiseSource, Observation, MAX_ABS_NOISE,
+};
 
 /// Limits the server enforces on top of the model's own, reported in the metadata.
 #[derive(Clone, Debug)]
@@ -20,6 +22,11 @@ pub struct Limits {
     pub max_image_side: u32,
     /// Largest `deadline_ms` accepted.
     pub max_deadline_ms: u32,
+    /// Longest time to receive an HTTP request body (`POST /v1/infer`).
+    pub body_read_timeout: Duration,
+    /// Pixels of encoded (JPEG/PNG) images being decoded at once, over all requests. Decoding
+    /// inflates a small file into width x height x 3 bytes and more: this bounds that memory.
+    pub max_decode_pixels: u64,
 }
 
 impl Default for Limits {
@@ -30,6 +37,9 @@ impl Default for Limits {
             max_prompt_bytes: 2048,
             max_image_side: 4096,
             max_deadline_ms: 3_600_000,
+            body_read_timeout: Duration::from_secs(30),
+            // Two of the largest images accepted (4096 x 4096), about 100 MB of RGB at once.
+            max_decode_pixels: 2 * 4096 * 4096,
         }
     }
 }
@@ -65,7 +75,8 @@ pub fn request(
     let info = meta.heads.iter().find(|h| h.name == head).ok_or_else(|| {
         let names: Vec<&str> = meta.heads.iter().map(|h| h.name.as_str()).collect();
         ServeError::not_found(format!(
-            "unknown head '{head}'; available: {}",
+            "unknown head '{}'; available: {}",
+            echo(&head),
             names.join(", ")
         ))
     })?;
@@ -73,7 +84,8 @@ pub fn request(
     if let Some(steps) = req.flow_steps {
         if info.max_steps <= 1 {
             return Err(ServeError::invalid(format!(
-                "flow_steps is only meaningful for a multi-step head; head '{head}' runs one pass"
+                "flow_steps is only meaningful for a multi-step head; head '{}' runs one pass",
+                echo(&head)
             )));
         }
         let max = info.max_steps.min(meta.max_flow_steps.max(1));
@@ -109,6 +121,13 @@ pub fn request(
             if let Some(i) = chunk.values.iter().position(|v| !v.is_finite()) {
                 return Err(ServeError::invalid(format!(
                     "initial_noise[{i}] is not finite"
+                )));
+            }
+            if let Some(i) = chunk.values.iter().position(|v| v.abs() > MAX_ABS_NOISE) {
+                return Err(ServeError::invalid(format!(
+                    "initial_noise[{i}] is {}; initial noise is standard normal, bounded to \
+                     |z| <= {MAX_ABS_NOISE}",
+                    chunk.values[i]
                 )));
             }
             NoiseSource::Explicit(chunk.values)
@@ -181,7 +200,7 @@ fn check_images(
         unknown.sort();
         return Err(ServeError::invalid(format!(
             "unknown camera(s) {}; this model has: {}",
-            unknown.join(", "),
+            echo_list(unknown.into_iter()),
             meta.cameras.join(", ")
         )));
     }
@@ -200,7 +219,12 @@ fn check_images(
     let mut out = BTreeMap::new();
     for (name, image) in images {
         let data = match image.data {
-            None => return Err(ServeError::invalid(format!("image '{name}' has no data"))),
+            None => {
+                return Err(ServeError::invalid(format!(
+                    "image '{}' has no data",
+                    echo(&name)
+                )))
+            }
             Some(pb::image::Data::Raw(raw)) => {
                 check_raw(&name, raw.height, raw.width, raw.data.len(), limits)?;
                 ImageData::Raw {
@@ -227,6 +251,7 @@ pub fn check_raw(
     len: usize,
     limits: &Limits,
 ) -> Result<(), ServeError> {
+    let name = echo(name);
     if height == 0 || width == 0 {
         return Err(ServeError::invalid(format!(
             "image '{name}' is zero-sized ({height}x{width})"
@@ -249,6 +274,7 @@ pub fn check_raw(
 
 /// Encoded bytes must at least look like JPEG or PNG; the engine decodes and reports the rest.
 fn check_encoded(name: &str, bytes: &[u8]) -> Result<(), ServeError> {
+    let name = echo(name);
     const JPEG: &[u8] = &[0xFF, 0xD8, 0xFF];
     const PNG: &[u8] = &[0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
     if bytes.is_empty() {
@@ -257,6 +283,11 @@ fn check_encoded(name: &str, bytes: &[u8]) -> Result<(), ServeError> {
     if !bytes.starts_with(JPEG) && !bytes.starts_with(PNG) {
         return Err(ServeError::invalid(format!(
             "image '{name}' is neither JPEG nor PNG"
+        )));
+    }
+    if let Some(why) = crate::preprocess::image::incomplete(bytes) {
+        return Err(ServeError::invalid(format!(
+            "image '{name}': {why} (truncated file?)"
         )));
     }
     Ok(())
@@ -355,6 +386,28 @@ mod tests {
                 },
                 Code::InvalidArgument,
                 "not finite",
+            ),
+            (
+                "noise huge",
+                |r| {
+                    let mut v = vec![0.5; 4 * 8];
+                    v[3] = 3e38;
+                    r.noise = Some(pb::infer_request::Noise::InitialNoise(pb::NoiseChunk {
+                        values: v,
+                    }))
+                },
+                Code::InvalidArgument,
+                "initial_noise[3] is 3",
+            ),
+            (
+                "noise just over the bound",
+                |r| {
+                    r.noise = Some(pb::infer_request::Noise::InitialNoise(pb::NoiseChunk {
+                        values: vec![-10.5; 4 * 8],
+                    }))
+                },
+                Code::InvalidArgument,
+                "|z| <= 10",
             ),
             (
                 "state nan",
@@ -480,6 +533,37 @@ mod tests {
             assert_eq!(c, code, "{what}: {m}");
             assert!(m.contains(text), "{what}: message '{m}' lacks '{text}'");
         }
+    }
+
+    #[test]
+    fn client_strings_come_back_bounded() {
+        let mut r = good_request();
+        r.head = "h".repeat(100_000);
+        let (c, m) = err(r);
+        assert_eq!(c, Code::NotFound);
+        assert!(m.len() < 300 && m.contains("(100000 bytes)"), "{m}");
+        assert!(m.contains("available: cimle, flow"), "{m}");
+
+        let mut r = good_request();
+        let img = r.images["base_0_rgb"].clone();
+        r.images.insert("c".repeat(20_000), img.clone());
+        let (c, m) = err(r);
+        assert_eq!(c, Code::InvalidArgument);
+        assert!(m.len() < 300 && m.contains("(20000 bytes)"), "{m}");
+
+        let mut r = good_request();
+        for i in 0..3000 {
+            r.images.insert(format!("cam{i:04}"), img.clone());
+        }
+        let (c, m) = err(r);
+        assert_eq!(c, Code::InvalidArgument);
+        assert!(m.contains("(3000 in all)") && m.len() < 400, "{m}");
+        assert!(m.contains("this model has: base_0_rgb"), "{m}");
+
+        let mut r = good_request();
+        r.head = "x\ny".into();
+        let (_, m) = err(r);
+        assert!(m.contains("x\\ny") && !m.contains('\n'), "{m}");
     }
 
     fn raw(h: u32, w: u32, data: Vec<u8>) -> pb::Image {
