@@ -39,6 +39,9 @@ pub enum Command {
     Serve(ServeArgs),
     /// Load benchmark: 1/4/8/16 robots over loopback gRPC, batching on and off.
     BenchServe(BenchServeArgs),
+    /// Soak a running server: N streams for a while, its RSS sampled; fails on any error or on
+    /// RSS growth past the bound after warm-up (scripts/soak.sh starts the server and runs this).
+    Soak(SoakArgs),
     /// Write the DROID-shaped demo checkpoint (deterministic random weights) to DIR.
     InitDemo { dir: PathBuf },
     /// Write the built-in default model (the trained miniature, robot `point2d`) to DIR.
@@ -323,6 +326,32 @@ impl ServeArgs {
             config,
         })
     }
+}
+
+#[derive(Debug, Args)]
+pub struct SoakArgs {
+    /// The server's gRPC address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub addr: std::net::SocketAddr,
+    /// The server's process id (its RSS is read from /proc).
+    #[arg(long)]
+    pub pid: u32,
+    /// Concurrent robots, each with its own connection and `Infer` stream.
+    #[arg(long, default_value_t = 32)]
+    pub robots: usize,
+    #[arg(long, default_value_t = 600.0)]
+    pub seconds: f64,
+    /// Seconds of load before the RSS baseline is taken.
+    #[arg(long, default_value_t = 60.0)]
+    pub warmup_s: f64,
+    /// Seconds between RSS samples.
+    #[arg(long, default_value_t = 10.0)]
+    pub sample_s: f64,
+    #[arg(long, default_value = "cimle")]
+    pub head: String,
+    /// Most RSS growth after warm-up accepted, percent.
+    #[arg(long, default_value_t = 5.0)]
+    pub max_growth_pct: f64,
 }
 
 #[derive(Debug, Args)]

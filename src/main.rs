@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::Parser;
 
-use cli::{BenchServeArgs, Cli, Command, LogFormat, ServeArgs};
+use cli::{BenchServeArgs, Cli, Command, LogFormat, ServeArgs, SoakArgs};
 use imle_vla::engine::{Engine, EngineOptions};
 use imle_vla::serve::loadgen::{self, LoadConfig};
 use imle_vla::serve::{self, BatcherConfig, PolicyModel};
@@ -94,6 +94,53 @@ async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
     };
     let engine = load_engine(dir, opts).await?;
     bench_suite(engine, &args).await
+}
+
+async fn soak_cmd(args: SoakArgs) -> anyhow::Result<()> {
+    let cfg = LoadConfig {
+        robots: args.robots,
+        duration: Duration::from_secs_f64(args.seconds),
+        warmup_requests: 2,
+        head: args.head.clone(),
+        flow_steps: None,
+    };
+    let r = loadgen::soak(
+        args.addr,
+        cfg,
+        args.pid,
+        Duration::from_secs_f64(args.warmup_s),
+        Duration::from_secs_f64(args.sample_s),
+    )
+    .await?;
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    println!(
+        "soak: robots={} seconds={:.0} requests={} errors={} hz={:.1} p50_ms={:.2} p99_ms={:.2} mean_batch={:.2}",
+        r.load.robots,
+        r.load.elapsed.as_secs_f64(),
+        r.load.requests,
+        r.load.errors,
+        r.load.hz,
+        r.load.p50_ms,
+        r.load.p99_ms,
+        r.load.mean_batch
+    );
+    println!(
+        "soak: rss_after_warmup={:.1} MiB rss_final={:.1} MiB rss_max={:.1} MiB growth={:+.2}% (bound {:.1}%)",
+        mib(r.warm_rss),
+        mib(r.final_rss),
+        mib(r.max_rss),
+        r.growth() * 100.0,
+        args.max_growth_pct
+    );
+    anyhow::ensure!(r.load.errors == 0, "{} requests failed", r.load.errors);
+    anyhow::ensure!(
+        r.growth() * 100.0 < args.max_growth_pct,
+        "RSS grew {:.2}% after warm-up (bound {:.1}%)",
+        r.growth() * 100.0,
+        args.max_growth_pct
+    );
+    println!("soak: PASS");
+    Ok(())
 }
 
 async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> anyhow::Result<()> {
@@ -266,6 +313,7 @@ fn main() -> anyhow::Result<()> {
             Command::Train(_) | Command::MiniTask(_) => unreachable!("handled above"),
             Command::Serve(args) => serve_cmd(args).await,
             Command::BenchServe(args) => bench_serve_cmd(args).await,
+            Command::Soak(args) => soak_cmd(args).await,
             Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
             Command::ExportDefault { dir } => imle_vla::engine::builtin::write_builtin_model(&dir),
             Command::Bench {

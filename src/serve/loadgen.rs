@@ -245,6 +245,87 @@ pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadRepo
     })
 }
 
+/// Resident set size of process `pid` in bytes, from `/proc` (Linux); `None` elsewhere.
+pub fn rss_bytes(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+/// What a soak run measured.
+#[derive(Clone, Debug)]
+pub struct SoakReport {
+    pub load: LoadReport,
+    /// (seconds since the load started, server RSS bytes), every sampling interval.
+    pub samples: Vec<(f64, u64)>,
+    /// RSS at the end of the warm-up (the baseline) and at the end of the run.
+    pub warm_rss: u64,
+    pub final_rss: u64,
+    pub max_rss: u64,
+}
+
+impl SoakReport {
+    /// Growth of RSS from the end of warm-up to the end, as a fraction of the baseline.
+    pub fn growth(&self) -> f64 {
+        self.final_rss as f64 / self.warm_rss.max(1) as f64 - 1.0
+    }
+}
+
+/// Drives a running server (process `pid`) with `cfg.robots` streams for `cfg.duration` and
+/// samples its RSS every `every`; the baseline is the sample at `warm_up` after the start.
+pub async fn soak(
+    addr: SocketAddr,
+    cfg: LoadConfig,
+    pid: u32,
+    warm_up: Duration,
+    every: Duration,
+) -> anyhow::Result<SoakReport> {
+    anyhow::ensure!(
+        rss_bytes(pid).is_some(),
+        "cannot read the RSS of process {pid} (/proc/{pid}/status)"
+    );
+    anyhow::ensure!(
+        warm_up < cfg.duration,
+        "the warm-up must be shorter than the run"
+    );
+    let t0 = Instant::now();
+    let load = tokio::spawn(drive(addr, cfg));
+    let mut samples = Vec::new();
+    let mut next = t0;
+    while !load.is_finished() {
+        if Instant::now() >= next {
+            let rss = rss_bytes(pid).context("the server process is gone")?;
+            let at = t0.elapsed().as_secs_f64();
+            println!("t={at:7.1}s rss={:.1} MiB", rss as f64 / (1 << 20) as f64);
+            samples.push((at, rss));
+            next += every;
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    let load = load.await.context("load task")??;
+    let final_rss = rss_bytes(pid).context("the server process is gone")?;
+    samples.push((t0.elapsed().as_secs_f64(), final_rss));
+    let warm_rss = samples
+        .iter()
+        .find(|(at, _)| *at >= warm_up.as_secs_f64())
+        .map(|&(_, r)| r)
+        .unwrap_or(final_rss);
+    let max_rss = samples
+        .iter()
+        .filter(|(at, _)| *at >= warm_up.as_secs_f64())
+        .map(|&(_, r)| r)
+        .max()
+        .unwrap_or(final_rss);
+    Ok(SoakReport {
+        load,
+        samples,
+        warm_rss,
+        final_rss,
+        max_rss,
+    })
+}
+
 /// The engine's own time for the benchmark request, without any server: `prepare` plus a batch
 /// of one, `iters` times; returns the median in ms. The served p50 minus this is what the server
 /// adds (transport, validation, queueing).
@@ -353,7 +434,7 @@ pub fn format_table(title: &str, reports: &[LoadReport]) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::percentile;
+    use super::*;
 
     #[test]
     fn percentile_takes_the_nearest_rank() {
@@ -362,5 +443,54 @@ mod tests {
         assert_eq!(percentile(&[1.0, 2.0, 3.0, 4.0], 0.99), 4.0);
         assert_eq!(percentile(&[5.0], 0.0), 5.0);
         assert!(percentile(&[], 0.5).is_nan());
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn soak_samples_the_servers_rss_and_counts_every_request() {
+        let model = Arc::new(crate::serve::testing::FakeModel::new());
+        let h = start(ServeConfig::ephemeral(), model).await.unwrap();
+        h.wait_warm(Duration::from_secs(10)).await.unwrap();
+        let cfg = LoadConfig {
+            robots: 2,
+            duration: Duration::from_millis(600),
+            warmup_requests: 1,
+            head: "flow".into(),
+            flow_steps: None,
+        };
+        let pid = std::process::id();
+        assert!(rss_bytes(pid).unwrap() > 0);
+        let r = soak(
+            h.grpc_addr,
+            cfg,
+            pid,
+            Duration::from_millis(100),
+            Duration::from_millis(200),
+        )
+        .await
+        .unwrap();
+        assert_eq!(r.load.errors, 0);
+        assert!(r.load.requests > 0);
+        assert!(r.samples.len() >= 2, "{:?}", r.samples);
+        assert!(r.warm_rss > 0 && r.max_rss >= r.final_rss.min(r.max_rss));
+        assert!(r.growth().is_finite());
+        assert!(
+            soak(
+                h.grpc_addr,
+                LoadConfig {
+                    robots: 1,
+                    duration: Duration::from_millis(10),
+                    warmup_requests: 0,
+                    head: "flow".into(),
+                    flow_steps: None
+                },
+                u32::MAX,
+                Duration::ZERO,
+                Duration::from_millis(5)
+            )
+            .await
+            .is_err(),
+            "a missing process was accepted"
+        );
+        h.shutdown().await.unwrap();
     }
 }
