@@ -39,6 +39,9 @@ pub enum Command {
     Serve(ServeArgs),
     /// Load benchmark: 1/4/8/16 robots over loopback gRPC, batching on and off.
     BenchServe(BenchServeArgs),
+    /// Soak a running server: N streams for a while, its RSS sampled; fails on any error or on
+    /// RSS growth past the bound after warm-up (scripts/soak.sh starts the server and runs this).
+    Soak(SoakArgs),
     /// Write the DROID-shaped demo checkpoint (deterministic random weights) to DIR.
     InitDemo { dir: PathBuf },
     /// Write the built-in default model (the trained miniature, robot `point2d`) to DIR.
@@ -213,6 +216,20 @@ pub struct ServeArgs {
     /// Longest wait for in-flight work at shutdown, seconds [default: 30].
     #[arg(long, env = "IMLE_VLA_SHUTDOWN_GRACE_S")]
     pub shutdown_grace_s: Option<u64>,
+    /// Most open connections on each of the HTTP and websocket ports (websocket sessions count);
+    /// more are closed at once [default: 1024].
+    #[arg(long, env = "IMLE_VLA_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Longest wait for an HTTP request's headers, also the longest a kept-alive HTTP connection
+    /// may idle, seconds [default: 10].
+    #[arg(long, env = "IMLE_VLA_HEADER_READ_TIMEOUT_S")]
+    pub header_read_timeout_s: Option<u64>,
+    /// Longest wait for a `POST /v1/infer` body, seconds [default: 30].
+    #[arg(long, env = "IMLE_VLA_BODY_READ_TIMEOUT_S")]
+    pub body_read_timeout_s: Option<u64>,
+    /// Most concurrent streams (RPCs) on one gRPC connection [default: 256].
+    #[arg(long, env = "IMLE_VLA_MAX_STREAMS_PER_CONNECTION")]
+    pub max_streams_per_connection: Option<u32>,
 }
 
 /// The `--config` file: the same options, all optional.
@@ -245,6 +262,10 @@ pub struct FileConfig {
     pub tls_key: Option<PathBuf>,
     pub drain_delay_ms: Option<u64>,
     pub shutdown_grace_s: Option<u64>,
+    pub max_connections: Option<usize>,
+    pub header_read_timeout_s: Option<u64>,
+    pub body_read_timeout_s: Option<u64>,
+    pub max_streams_per_connection: Option<u32>,
 }
 
 /// Everything `serve` needs after merging flags, environment, file and defaults.
@@ -253,6 +274,16 @@ pub struct ResolvedServe {
     pub checkpoint: Option<PathBuf>,
     pub engine: imle_vla::engine::EngineOptions,
     pub config: ServeConfig,
+}
+
+/// An empty key (often `--api-key "$KEY"` with KEY unset) would turn authentication off without
+/// a word: refuse it, as an empty key file is refused.
+fn non_empty_key(key: String, what: &str) -> anyhow::Result<String> {
+    anyhow::ensure!(
+        !key.trim().is_empty(),
+        "{what} is empty; give a non-empty key, or leave it out to serve without one"
+    );
+    Ok(key)
 }
 
 fn read_key_file(path: &Path) -> anyhow::Result<String> {
@@ -278,10 +309,10 @@ impl ServeArgs {
         let db = BatcherConfig::default();
         let dl = Limits::default();
         let api_key = match (self.api_key, self.api_key_file) {
-            (Some(k), _) => Some(k),
+            (Some(k), _) => Some(non_empty_key(k, "--api-key")?),
             (None, Some(f)) => Some(read_key_file(&f)?),
             (None, None) => match (file.api_key, file.api_key_file) {
-                (Some(k), _) => Some(k),
+                (Some(k), _) => Some(non_empty_key(k, "api_key in the config file")?),
                 (None, Some(f)) => Some(read_key_file(&f)?),
                 (None, None) => None,
             },
@@ -328,8 +359,26 @@ impl ServeArgs {
                     .max_message_bytes
                     .or(file.max_message_bytes)
                     .unwrap_or(dl.max_message_bytes),
+                body_read_timeout: self
+                    .body_read_timeout_s
+                    .or(file.body_read_timeout_s)
+                    .map(Duration::from_secs)
+                    .unwrap_or(dl.body_read_timeout),
                 ..dl
             },
+            max_connections: self
+                .max_connections
+                .or(file.max_connections)
+                .unwrap_or(d.max_connections),
+            header_read_timeout: self
+                .header_read_timeout_s
+                .or(file.header_read_timeout_s)
+                .map(Duration::from_secs)
+                .unwrap_or(d.header_read_timeout),
+            max_streams_per_connection: self
+                .max_streams_per_connection
+                .or(file.max_streams_per_connection)
+                .unwrap_or(d.max_streams_per_connection),
             api_key,
             protect_health: self.protect_health || file.protect_health.unwrap_or(false),
             tls,
@@ -375,6 +424,32 @@ impl ServeArgs {
             config,
         })
     }
+}
+
+#[derive(Debug, Args)]
+pub struct SoakArgs {
+    /// The server's gRPC address.
+    #[arg(long, default_value = "127.0.0.1:50051")]
+    pub addr: std::net::SocketAddr,
+    /// The server's process id (its RSS is read from /proc).
+    #[arg(long)]
+    pub pid: u32,
+    /// Concurrent robots, each with its own connection and `Infer` stream.
+    #[arg(long, default_value_t = 32)]
+    pub robots: usize,
+    #[arg(long, default_value_t = 600.0)]
+    pub seconds: f64,
+    /// Seconds of load before the RSS baseline is taken.
+    #[arg(long, default_value_t = 60.0)]
+    pub warmup_s: f64,
+    /// Seconds between RSS samples.
+    #[arg(long, default_value_t = 10.0)]
+    pub sample_s: f64,
+    #[arg(long, default_value = "cimle")]
+    pub head: String,
+    /// Most RSS growth after warm-up accepted, percent.
+    #[arg(long, default_value_t = 5.0)]
+    pub max_growth_pct: f64,
 }
 
 #[derive(Debug, Args)]
@@ -456,6 +531,61 @@ mod tests {
             .resolve()
             .unwrap();
         assert_eq!(r.config.api_key.as_deref(), Some("flag"));
+    }
+
+    #[test]
+    fn an_empty_api_key_is_refused_wherever_it_comes_from() {
+        for flag in ["", "  "] {
+            let e = parse(&["--api-key", flag]).resolve().unwrap_err();
+            assert!(format!("{e:#}").contains("--api-key is empty"), "{e:#}");
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let cfg = dir.path().join("serve.toml");
+        std::fs::write(&cfg, "api_key = \"\"\n").unwrap();
+        let e = parse(&["--config", cfg.to_str().unwrap()])
+            .resolve()
+            .unwrap_err();
+        assert!(
+            format!("{e:#}").contains("api_key in the config file is empty"),
+            "{e:#}"
+        );
+        let key = dir.path().join("key.txt");
+        std::fs::write(&key, "\n").unwrap();
+        assert!(parse(&["--api-key-file", key.to_str().unwrap()])
+            .resolve()
+            .is_err());
+        // A real key still works.
+        let r = parse(&["--api-key", "k"]).resolve().unwrap();
+        assert_eq!(r.config.api_key.as_deref(), Some("k"));
+    }
+
+    #[test]
+    fn connection_limits_have_flags() {
+        let r = parse(&[
+            "--max-connections",
+            "7",
+            "--header-read-timeout-s",
+            "3",
+            "--body-read-timeout-s",
+            "4",
+            "--max-streams-per-connection",
+            "5",
+        ])
+        .resolve()
+        .unwrap();
+        assert_eq!(r.config.max_connections, 7);
+        assert_eq!(r.config.header_read_timeout, Duration::from_secs(3));
+        assert_eq!(r.config.limits.body_read_timeout, Duration::from_secs(4));
+        assert_eq!(r.config.max_streams_per_connection, 5);
+        let d = parse(&[]).resolve().unwrap().config;
+        assert_eq!(
+            (
+                d.max_connections,
+                d.header_read_timeout.as_secs(),
+                d.max_streams_per_connection
+            ),
+            (1024, 10, 256)
+        );
     }
 
     #[test]

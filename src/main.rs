@@ -8,50 +8,31 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use tracing_subscriber::EnvFilter;
 
-use cli::{BenchServeArgs, Cli, Command, LogFormat, ServeArgs};
+use cli::{BenchServeArgs, Cli, Command, LogFormat, ServeArgs, SoakArgs};
 use imle_vla::engine::{Engine, EngineOptions};
 use imle_vla::serve::loadgen::{self, LoadConfig};
 use imle_vla::serve::{self, BatcherConfig, PolicyModel};
 
 fn init_logs(format: LogFormat) {
-    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_target(false)
-        .with_writer(std::io::stderr);
-    match format {
-        LogFormat::Text => builder.init(),
-        LogFormat::Json => builder.json().flatten_event(true).init(),
-    }
+    serve::logging::init(match format {
+        LogFormat::Text => serve::logging::LogFormat::Text,
+        LogFormat::Json => serve::logging::LogFormat::Json,
+    });
 }
 
 /// The checkpoint to load: the given directory, or the built-in model (the trained miniature,
-/// compiled in), written once per content fingerprint into the user's cache directory (or the
-/// temp directory) and reused after that.
+/// compiled in), kept in the user's cache directory (or the temp directory), checked against the
+/// embedded bytes at every start and rewritten where it differs.
 fn checkpoint_dir(given: Option<PathBuf>) -> anyhow::Result<PathBuf> {
     if let Some(dir) = given {
         return Ok(dir);
     }
-    let base = std::env::var_os("XDG_CACHE_HOME")
-        .map(PathBuf::from)
-        .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache")))
-        .unwrap_or_else(std::env::temp_dir);
-    let dir = base.join("imle-vla").join(format!(
-        "builtin-{}",
-        imle_vla::engine::builtin::fingerprint()
-    ));
-    if !dir.join("config.json").is_file() {
-        // Write beside and rename, so an interrupted write never looks complete.
-        let tmp = dir.with_extension(format!("tmp-{}", std::process::id()));
-        imle_vla::engine::builtin::write_builtin_model(&tmp)
-            .context("writing the built-in model")?;
-        if std::fs::rename(&tmp, &dir).is_err() {
-            // Another process won the race; use its copy.
-            let _ = std::fs::remove_dir_all(&tmp);
-        }
-        tracing::info!(dir = %dir.display(), "wrote the built-in model (the trained miniature)");
+    let dir = imle_vla::engine::builtin::cache_dir();
+    let rewritten = imle_vla::engine::builtin::ensure_builtin_model(&dir)
+        .context("writing the built-in model")?;
+    if !rewritten.is_empty() {
+        tracing::info!(dir = %dir.display(), files = ?rewritten, "wrote the built-in model (the trained miniature)");
     }
     Ok(dir)
 }
@@ -113,6 +94,53 @@ async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
     };
     let engine = load_engine(dir, opts).await?;
     bench_suite(engine, &args).await
+}
+
+async fn soak_cmd(args: SoakArgs) -> anyhow::Result<()> {
+    let cfg = LoadConfig {
+        robots: args.robots,
+        duration: Duration::from_secs_f64(args.seconds),
+        warmup_requests: 2,
+        head: args.head.clone(),
+        flow_steps: None,
+    };
+    let r = loadgen::soak(
+        args.addr,
+        cfg,
+        args.pid,
+        Duration::from_secs_f64(args.warmup_s),
+        Duration::from_secs_f64(args.sample_s),
+    )
+    .await?;
+    let mib = |b: u64| b as f64 / (1 << 20) as f64;
+    println!(
+        "soak: robots={} seconds={:.0} requests={} errors={} hz={:.1} p50_ms={:.2} p99_ms={:.2} mean_batch={:.2}",
+        r.load.robots,
+        r.load.elapsed.as_secs_f64(),
+        r.load.requests,
+        r.load.errors,
+        r.load.hz,
+        r.load.p50_ms,
+        r.load.p99_ms,
+        r.load.mean_batch
+    );
+    println!(
+        "soak: rss_after_warmup={:.1} MiB rss_final={:.1} MiB rss_max={:.1} MiB growth={:+.2}% (bound {:.1}%)",
+        mib(r.warm_rss),
+        mib(r.final_rss),
+        mib(r.max_rss),
+        r.growth() * 100.0,
+        args.max_growth_pct
+    );
+    anyhow::ensure!(r.load.errors == 0, "{} requests failed", r.load.errors);
+    anyhow::ensure!(
+        r.growth() * 100.0 < args.max_growth_pct,
+        "RSS grew {:.2}% after warm-up (bound {:.1}%)",
+        r.growth() * 100.0,
+        args.max_growth_pct
+    );
+    println!("soak: PASS");
+    Ok(())
 }
 
 async fn bench_suite<M: PolicyModel>(model: Arc<M>, args: &BenchServeArgs) -> anyhow::Result<()> {
@@ -285,6 +313,7 @@ fn main() -> anyhow::Result<()> {
             Command::Train(_) | Command::MiniTask(_) => unreachable!("handled above"),
             Command::Serve(args) => serve_cmd(args).await,
             Command::BenchServe(args) => bench_serve_cmd(args).await,
+            Command::Soak(args) => soak_cmd(args).await,
             Command::InitDemo { dir } => imle_vla::engine::demo::write_demo_checkpoint(&dir),
             Command::Inspect { dir, checkpoint } => {
                 print!(

@@ -29,6 +29,10 @@ data:
   IMLE_VLA_QUEUE_CAPACITY: "64"
   IMLE_VLA_MODEL_THREADS: ""
   IMLE_VLA_MAX_MESSAGE_BYTES: ""
+  IMLE_VLA_MAX_CONNECTIONS: ""
+  IMLE_VLA_HEADER_READ_TIMEOUT_S: ""
+  IMLE_VLA_BODY_READ_TIMEOUT_S: ""
+  IMLE_VLA_MAX_STREAMS_PER_CONNECTION: ""
   IMLE_VLA_API_KEY_FILE: ""          # or the Secret below (IMLE_VLA_API_KEY); not both
   IMLE_VLA_PROTECT_HEALTH: ""        # "true": the key also guards the probes' endpoints
   IMLE_VLA_TLS_CERT: ""
