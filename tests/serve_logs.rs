@@ -55,10 +55,19 @@ async fn client_strings_cannot_forge_text_log_lines() {
     h.shutdown().await.unwrap();
 
     let text = String::from_utf8(out.0.lock().unwrap().clone()).unwrap();
-    assert!(text.contains("request failed"), "the failure was not logged:\n{text}");
+    assert!(
+        text.contains("request failed"),
+        "the failure was not logged:\n{text}"
+    );
     for line in text.lines() {
         assert!(!line.starts_with("FORGED"), "forged line: {line:?}\n{text}");
     }
-    assert!(text.contains(r"id-1\nFORGED"), "request id not escaped:\n{text}");
-    assert!(!text.contains('\u{1b}'), "escape codes in text logs that are not a terminal:\n{text}");
+    assert!(
+        text.contains(r"id-1\nFORGED"),
+        "request id not escaped:\n{text}"
+    );
+    assert!(
+        !text.contains('\u{1b}'),
+        "escape codes in text logs that are not a terminal:\n{text}"
+    );
 }
