@@ -87,6 +87,17 @@ pub enum Command {
         #[arg(long, default_value_t = 40)]
         tokens: usize,
     },
+    /// Our SigLIP vision tower against candle-transformers' on the same weights, alternating.
+    BenchVision {
+        #[arg(long, default_value = "small-droid")]
+        config: String,
+        #[arg(long, value_delimiter = ',', default_value = "1,8")]
+        batch: Vec<usize>,
+        #[arg(long, default_value_t = 10)]
+        iters: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+    },
 }
 
 /// What a checkpoint folder cannot tell by itself (`inspect` takes the same as `serve`).

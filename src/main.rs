@@ -312,6 +312,12 @@ fn main() -> anyhow::Result<()> {
                     tokens,
                 },
             ),
+            Command::BenchVision {
+                config,
+                batch,
+                iters,
+                warmup,
+            } => imle_vla::bench::vision::run(&config, &batch, iters, warmup),
         }
     })
 }

@@ -1,6 +1,7 @@
 //! Benchmarks, apart from the serving rooms: the engine benchmark (`imle-vla bench`), the server
 //! suite (`bench-serve`) and its load generator (also `soak`), a fixed-cost model to measure the
-//! server alone, and the one percentile rule they all report with.
+//! server alone, our vision tower against candle-transformers' (`bench-vision`), and the one
+//! percentile rule they all report with.
 
 pub mod engine;
 pub mod fixed_cost;
@@ -8,5 +9,6 @@ pub mod loadgen;
 pub mod replay;
 pub mod serve;
 pub mod stats;
+pub mod vision;
 
 pub use engine::{run, BenchOptions};

@@ -5,6 +5,14 @@
 //! suffix, or a joint sequence), and the layer finishes with o_proj, residual, norm, MLP and
 //! residual (`finish`). The VLM uses plain RMSNorm; the pi0.5 action expert uses adaRMS, whose
 //! modulation depends only on the flow time and is therefore computed once per time value.
+//!
+//! Why not candle-transformers' `gemma` model: it is a causal language model end to end (its own
+//! embedding, causal mask and logits), while pi0.5 needs the layer split in two around the
+//! attention (the prefix's keys and values are reused by every expert pass, and a joint pass
+//! mixes two stacks of different widths in one softmax), a bidirectional prefix mask, and the
+//! expert's adaRMS norms conditioned on the flow time. None of these can be expressed through the
+//! library's public API without copying it, so the layer is written here against the reference
+//! (tests/parity.rs holds it to LeRobot's outputs at 1e-4).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;

@@ -122,7 +122,21 @@ impl SiglipVision {
         })
     }
 
+    /// The projected image tokens `[N, patches, vlm_width]` the language model reads.
     pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        self.project(&self.tower(images)?)
+    }
+
+    /// PaliGemma's projector over the tower's output: `[N, patches, vlm_width]`.
+    pub fn project(&self, tower_out: &Tensor) -> Result<Tensor> {
+        // pi0 feeds the projected tokens unscaled (HF PaliGemma would divide by sqrt(width)).
+        self.projector.forward(tower_out)
+    }
+
+    /// The vision tower alone, through its final LayerNorm: `[N, patches, hidden]`, the output
+    /// of candle-transformers' `siglip::VisionModel` without its pooling head (the benchmark
+    /// and the cross-check against that library compare this).
+    pub fn tower(&self, images: &Tensor) -> Result<Tensor> {
         let (n, c, hgt, wid) = images.dims4()?;
         let p = self.cfg.patch_size;
         if c != 3 || hgt != self.cfg.image_size || wid != self.cfg.image_size {
@@ -148,7 +162,6 @@ impl SiglipVision {
         for layer in &self.layers {
             x = layer.forward(&x, heads, hd)?;
         }
-        // pi0 feeds the projected tokens unscaled (HF PaliGemma would divide by sqrt(width)).
-        self.projector.forward(&layer_norm(&self.post_ln, &x)?)
+        layer_norm(&self.post_ln, &x)
     }
 }

@@ -35,7 +35,9 @@ pub mod validate;
 
 /// Code generated from `proto/imle_vla/v1/policy.proto`.
 pub mod pb {
-    #![allow(clippy::all)]
+    // Generated: the proto file documents every message and field (prost copies those comments
+    // as docs); the generated service plumbing around them has none.
+    #![allow(clippy::all, missing_docs)]
     tonic::include_proto!("imle_vla.v1");
     /// For server reflection.
     pub const FILE_DESCRIPTOR_SET: &[u8] =
