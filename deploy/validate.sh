@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Validates everything under deploy/ with the real tools, without a Docker engine:
 #   docker compose v2 CLI (`config`), hadolint, shellcheck, promtool (config, rules, rule unit
-#   tests, every dashboard query parsed as PromQL), the dashboard's metric names, kustomize
+#   tests, every dashboard query parsed as PromQL), the dashboard's metric names (every metric the
+#   server exports, listed in metrics.txt, shown; the list matches src/serve/metrics.rs and, where
+#   the binary is built, a live server's /metrics), kustomize
 #   (kubectl's) + kubernetes-validate (strict, offline schemas), the container entrypoint's tests,
 #   and that compose, Kubernetes and the entrypoint set every `serve` flag by IMLE_VLA_*.
 # Installs what it needs: a venv at deploy/.venv-validate (PyPI, pinned in
@@ -148,12 +150,21 @@ check "prometheus scrapes server:8080/metrics" prom_targets
 # Grafana: JSON, metric names, every query parsed by promtool, provisioning files.
 dash=grafana/dashboards/imle-vla.json
 check "dashboard is JSON" "$bin/python" -m json.tool "$dash" /dev/null
-check "dashboard and rules use only the server's metric names" \
-  "$bin/python" check_dashboard.py "$dash" prometheus/rules.yml --emit-rules "$tmp/dashboard-queries.yml"
+check "dashboard shows every listed metric; dashboard and rules use only the server's names" \
+  "$bin/python" check_dashboard.py "$dash" prometheus/rules.yml --emit-rules "$tmp/dashboard-queries.yml" \
+  --metrics metrics.txt --source ../src/serve/metrics.rs
 check "promtool parses every dashboard query" promtool check rules "$tmp/dashboard-queries.yml"
 sed 's/imle_vla_queue_depth/imle_vla_queue_len/' "$dash" >"$tmp/bad-dashboard.json"
 check_rejects "a dashboard with an unknown metric is rejected" \
   "$bin/python" check_dashboard.py "$tmp/bad-dashboard.json" prometheus/rules.yml --emit-rules "$tmp/x.yml"
+{ cat metrics.txt && echo "imle_vla_unshown_total counter"; } >"$tmp/more-metrics.txt"
+check_rejects "a listed metric that no panel shows is rejected" \
+  "$bin/python" check_dashboard.py "$dash" prometheus/rules.yml --emit-rules "$tmp/x.yml" \
+  --metrics "$tmp/more-metrics.txt"
+grep -v '^process_threads ' metrics.txt >"$tmp/fewer-metrics.txt"
+check_rejects "a metric src/serve/metrics.rs defines but metrics.txt lacks is rejected" \
+  "$bin/python" check_dashboard.py "$dash" prometheus/rules.yml --emit-rules "$tmp/x.yml" \
+  --metrics "$tmp/fewer-metrics.txt" --source ../src/serve/metrics.rs
 provisioning() {
   "$bin/python" - <<'PY'
 import json, yaml
@@ -230,6 +241,73 @@ env_check_rejects() {
       --k8s "$tmp/bad-base.yaml" --entrypoint docker-entrypoint.sh
 }
 check "a deployment missing a serve variable is rejected" env_check_rejects
+
+# A live server (the built binary, its built-in model, --record) after one answered and one
+# undecodable request: its /metrics exports exactly what metrics.txt lists (tests/metrics_exported.rs
+# checks the same on the stand-in model in every `cargo test`).
+live_metrics() {
+  if [[ ! -x $server_bin ]]; then
+    echo "no built binary at $server_bin: not scraped (tests/metrics_exported.rs covers it)"
+    return 0
+  fi
+  "$bin/python" - "$server_bin" "$tmp" >"$tmp/live-metrics.txt" <<'PY' || return 1
+import base64, json, os, socket, subprocess, sys, time, urllib.error, urllib.request
+server, tmp = sys.argv[1], sys.argv[2]
+ports = []
+for _ in range(3):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    ports.append(s.getsockname()[1])
+    s.close()
+env = {k: v for k, v in os.environ.items() if not k.startswith("IMLE_VLA_")}
+env["XDG_CACHE_HOME"] = os.path.join(tmp, "cache")
+log = open(os.path.join(tmp, "live-serve.log"), "wb")
+proc = subprocess.Popen(
+    [server, "serve", "--host", "127.0.0.1", "--grpc-port", str(ports[0]),
+     "--http-port", str(ports[1]), "--ws-port", str(ports[2]),
+     "--record", os.path.join(tmp, "live-recording")],
+    env=env, stdout=log, stderr=subprocess.STDOUT)
+base = f"http://127.0.0.1:{ports[1]}"
+def call(path, body=None):
+    req = urllib.request.Request(base + path, data=body, headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return r.status, r.read().decode()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read().decode()
+try:
+    t0 = time.time()
+    while True:
+        if proc.poll() is not None:
+            sys.exit(f"the server exited ({proc.returncode}); see {log.name}")
+        try:
+            if call("/readyz")[0] == 200:
+                break
+        except OSError:
+            pass
+        if time.time() - t0 > 120:
+            sys.exit("the server was not ready within 120 s")
+        time.sleep(0.2)
+    meta = json.loads(call("/v1/metadata")[1])
+    h, w = meta["image_height"], meta["image_width"]
+    image = {"height": h, "width": w, "data": base64.b64encode(bytes(h * w * 3)).decode()}
+    ok = {"prompt": "go", "seed": 1, "state": [0.5] * meta["state_dim"],
+          "images": {c: image for c in meta["required_cameras"]}}
+    status, body = call("/v1/infer", json.dumps(ok).encode())
+    assert status == 200, (status, body)
+    status, body = call("/v1/infer", b"{not json")
+    assert status == 400, (status, body)
+    status, text = call("/metrics")
+    assert status == 200, status
+    print(text)
+finally:
+    proc.terminate()
+    proc.wait(timeout=60)
+PY
+  "$bin/python" check_dashboard.py "$dash" prometheus/rules.yml --emit-rules "$tmp/x.yml" \
+    --metrics metrics.txt --scrape "$tmp/live-metrics.txt"
+}
+check "a live server's /metrics exports exactly what metrics.txt lists" live_metrics
 
 # The CUDA build script (not run here: it takes ~10+ minutes; see README).
 check "build-cuda.sh --help" bash build-cuda.sh --help

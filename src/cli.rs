@@ -434,6 +434,8 @@ impl ServeArgs {
                     self.record_max_mb.or(file.record_max_mb).unwrap_or(1024),
                 )
             }),
+            // Measured by `serve` around the load itself.
+            load_time: None,
         };
         Ok(ResolvedServe {
             checkpoint: self.checkpoint.or(file.checkpoint),

@@ -56,9 +56,12 @@ async fn load_engine(dir: PathBuf, opts: EngineOptions) -> anyhow::Result<Arc<En
 
 async fn serve_cmd(args: ServeArgs) -> anyhow::Result<()> {
     let resolved = args.resolve()?;
+    let t0 = std::time::Instant::now();
     let dir = checkpoint_dir(resolved.checkpoint)?;
     let engine = load_engine(dir, resolved.engine).await?;
-    serve::run(resolved.config, engine).await
+    let mut config = resolved.config;
+    config.load_time = Some(t0.elapsed());
+    serve::run(config, engine).await
 }
 
 async fn replay_cmd(args: ReplayArgs) -> anyhow::Result<()> {

@@ -36,10 +36,10 @@ static GLOBAL: Counting = Counting;
 
 /// What the server records for one request that ran in a batch of one.
 fn one_request(m: &Metrics) {
-    m.request_finished("flow", Transport::Grpc, "OK", Duration::from_millis(3));
-    m.queue_wait(Duration::from_micros(200));
+    m.request_finished("m", "flow", Transport::Grpc, "OK", Duration::from_millis(3));
+    m.queue_wait("m", "flow", Duration::from_micros(200));
     m.batch_ran(1, 0.002);
-    m.inference_done("flow", 0.001, 16);
+    m.inference_done("m", "flow", 0.001, 16);
 }
 
 #[test]

@@ -101,19 +101,35 @@ async fn sixteen_streams_get_their_own_results_and_share_batches() {
         sample(
             &text,
             "imle_vla_requests_total",
-            "head=\"cimle\",transport=\"grpc\",status=\"OK\""
+            "model=\"fake-model\",head=\"cimle\",transport=\"grpc\",status=\"OK\""
         ),
         Some(128.0)
     );
     assert_eq!(
-        sample(&text, "imle_vla_forward_passes_total", "head=\"cimle\""),
+        sample(
+            &text,
+            "imle_vla_forward_passes_total",
+            "model=\"fake-model\",head=\"cimle\""
+        ),
         Some(128.0)
     );
     assert_eq!(
-        sample(&text, "imle_vla_actions_total", "head=\"cimle\""),
+        sample(
+            &text,
+            "imle_vla_actions_total",
+            "model=\"fake-model\",head=\"cimle\""
+        ),
         Some(128.0 * 4.0)
     );
-    assert!(sample(&text, "imle_vla_inference_hz", "head=\"cimle\"").unwrap() > 0.0);
+    assert!(
+        sample(
+            &text,
+            "imle_vla_inference_hz",
+            "model=\"fake-model\",head=\"cimle\""
+        )
+        .unwrap()
+            > 0.0
+    );
     h.shutdown().await.unwrap();
 }
 
@@ -275,7 +291,7 @@ async fn bad_inputs_on_a_stream_get_their_codes_and_the_stream_keeps_serving() {
         sample(
             &text,
             "imle_vla_requests_total",
-            "head=\"cimle\",transport=\"grpc\",status=\"INVALID_ARGUMENT\""
+            "model=\"fake-model\",head=\"cimle\",transport=\"grpc\",status=\"INVALID_ARGUMENT\""
         ),
         Some(12.0)
     );
@@ -283,7 +299,7 @@ async fn bad_inputs_on_a_stream_get_their_codes_and_the_stream_keeps_serving() {
         sample(
             &text,
             "imle_vla_requests_total",
-            "head=\"unknown\",transport=\"grpc\",status=\"NOT_FOUND\""
+            "model=\"fake-model\",head=\"unknown\",transport=\"grpc\",status=\"NOT_FOUND\""
         ),
         Some(2.0)
     );
@@ -342,6 +358,19 @@ async fn queue_full_is_resource_exhausted_and_expired_deadlines_are_not_run() {
     assert!(busy.await.unwrap().is_ok());
     tokio::time::sleep(Duration::from_millis(50)).await;
     assert_eq!(model.batch_sizes().iter().sum::<usize>(), 3);
+    // Both expired requests are deadline misses: the 50 ms one in the queue, the grpc-timeout one
+    // in the queue or, when tonic ended the call first, at the transport.
+    let text = metrics_text(&h).await;
+    let misses = |stage: &str| {
+        sample(
+            &text,
+            "imle_vla_deadline_misses_total",
+            &format!("model=\"fake-model\",head=\"cimle\",stage=\"{stage}\""),
+        )
+        .unwrap()
+    };
+    assert_eq!(misses("queue") + misses("transport"), 2.0, "{text}");
+    assert_eq!(misses("preprocess") + misses("late"), 0.0, "{text}");
     h.shutdown().await.unwrap();
 }
 
@@ -379,7 +408,7 @@ async fn a_client_that_disconnects_frees_its_slot_and_is_not_run() {
         sample(
             &text,
             "imle_vla_requests_total",
-            "head=\"cimle\",transport=\"grpc\",status=\"CANCELLED\""
+            "model=\"fake-model\",head=\"cimle\",transport=\"grpc\",status=\"CANCELLED\""
         ),
         Some(1.0)
     );
@@ -631,6 +660,19 @@ async fn openpi_websocket_speaks_the_protocol() {
         Message::Close(Some(frame)) => assert_eq!(u16::from(frame.code), 1011),
         other => panic!("expected close 1011, got {other:?}"),
     }
+    // Counted as a request that named no head, not under the default head.
+    let text = metrics_text(&h).await;
+    let failed = |head: &str| {
+        sample(
+            &text,
+            "imle_vla_requests_total",
+            &format!(
+                "model=\"fake-model\",head=\"{head}\",transport=\"websocket\",status=\"INVALID_ARGUMENT\""
+            ),
+        )
+    };
+    assert_eq!(failed("unresolved"), Some(1.0), "{text}");
+    assert_eq!(failed("cimle"), None, "{text}");
     // The server keeps serving other sessions; /healthz answers on the websocket port.
     let r = http(h.ws_addr, "GET", "/healthz", &[], b"").await;
     assert_eq!((r.status, r.body.as_str()), (200, "OK\n"));
@@ -719,7 +761,7 @@ async fn http_api_health_metrics_metadata_and_json_infer() {
         sample(
             &text.body,
             "imle_vla_requests_total",
-            "head=\"flow\",transport=\"http\",status=\"OK\""
+            "model=\"fake-model\",head=\"flow\",transport=\"http\",status=\"OK\""
         ),
         Some(1.0)
     );

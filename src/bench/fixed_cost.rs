@@ -43,6 +43,8 @@ impl FixedCostModel {
                 max_prompt_tokens: 48,
                 max_flow_steps: 10,
                 robot: "droid".into(),
+                device: "cpu".into(),
+                dtype: "f32".into(),
                 ..Default::default()
             },
             batch_cost,

@@ -355,6 +355,12 @@ impl Engine {
                 None if ck.weights == "model_ema.safetensors" => "ema".into(),
                 None => "single".into(),
             },
+            device: match device.location() {
+                candle_core::DeviceLocation::Cpu => "cpu".to_string(),
+                candle_core::DeviceLocation::Cuda { gpu_id } => format!("cuda:{gpu_id}"),
+                candle_core::DeviceLocation::Metal { gpu_id } => format!("metal:{gpu_id}"),
+            },
+            dtype: dtype.as_str().to_string(),
         };
         let pre = preprocessor(ck, &cfg, tokenizer, stats, quantile_eps);
         Ok(Engine {

@@ -131,4 +131,8 @@ pub struct ModelMetadata {
     pub checkpoint_format: String,
     /// Which weights are served: `main`, `ema` or `single` (a file with one set).
     pub weights: String,
+    /// Where the model runs: `cpu` or `cuda:N` (empty: not told, e.g. a stand-in model).
+    pub device: String,
+    /// The dtype of the model's weights and activations: `f32` or `bf16` (empty: not told).
+    pub dtype: String,
 }

@@ -353,6 +353,8 @@ impl<M: PolicyModel> Worker<M> {
                 continue;
             }
             if job.deadline.is_some_and(|d| d <= start) {
+                // Counted as a deadline miss by the submitter, which sees this answer (or, if it
+                // gave up first, counts its own).
                 let waited = start - job.enqueued;
                 let _ = job.tx.send(Done {
                     result: Err(ServeError::new(
@@ -414,12 +416,13 @@ impl<M: PolicyModel> Worker<M> {
             .find_map(|r| r.as_ref().ok().map(|r| r.backbone_s))
             .unwrap_or_else(|| start.elapsed().as_secs_f64());
         self.metrics.batch_ran(n, backbone_s);
+        let model = &self.model.metadata().model_id;
         for ((head, enqueued, tx), result) in waiting.into_iter().zip(results) {
             let queue_wait = start.saturating_duration_since(enqueued);
-            self.metrics.queue_wait(queue_wait);
+            self.metrics.queue_wait(model, &head, queue_wait);
             if let Ok(r) = &result {
                 self.metrics
-                    .inference_done(&head, r.head_s, r.horizon as u64);
+                    .inference_done(model, &head, r.head_s, r.horizon as u64);
             }
             let _ = tx.send(Done { result, queue_wait });
         }

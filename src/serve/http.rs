@@ -274,12 +274,7 @@ async fn infer<M: PolicyModel>(
     let req = match parsed {
         Ok(r) => r,
         Err(e) => {
-            state.metrics.request_finished(
-                &state.model.metadata().default_head,
-                Transport::Http,
-                e.code_name(),
-                received.elapsed(),
-            );
+            pipeline::unresolved_failure(&state, Transport::Http, &e, received);
             return error_response(&e);
         }
     };

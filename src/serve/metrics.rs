@@ -2,7 +2,14 @@
 //!
 //! Every server owns its own Prometheus recorder (not the process-global one), so several servers
 //! in one process (tests) keep separate counts, and `/metrics` renders exactly this server's view.
-//! Names are fixed: dashboards are written against them. Units are seconds.
+//! Names are fixed: dashboards are written against them (`deploy/metrics.txt` lists every name
+//! and type; `tests/metrics_exported.rs` checks it against a live `/metrics`, and
+//! `deploy/check_dashboard.py` checks the dashboard shows each). Units are seconds and bytes.
+//!
+//! Labels: `model` (the model id of the metadata) on every per-request metric; `head` is the
+//! head that served or would have served the request, [`HEAD_UNRESOLVED`] for a request that
+//! failed before any head was named (its body did not decode) and [`HEAD_UNKNOWN`] for one that
+//! named a head the model does not have (client text never becomes a label value).
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -13,6 +20,9 @@ use metrics::{Key, Label, Level, Metadata, Recorder};
 use metrics_exporter_prometheus::{
     Matcher, PrometheusBuilder, PrometheusHandle, PrometheusRecorder,
 };
+
+use super::process;
+use crate::engine::ModelMetadata;
 
 pub const REQUESTS_TOTAL: &str = "imle_vla_requests_total";
 pub const REQUEST_DURATION: &str = "imle_vla_request_duration_seconds";
@@ -31,6 +41,59 @@ pub const RECORD_FRAMES_TOTAL: &str = "imle_vla_record_frames_total";
 pub const RECORD_DROPPED_TOTAL: &str = "imle_vla_record_dropped_total";
 pub const RECORD_BYTES: &str = "imle_vla_record_bytes";
 pub const RECORD_FILES_REMOVED_TOTAL: &str = "imle_vla_record_files_removed_total";
+pub const DEADLINE_MISSES_TOTAL: &str = "imle_vla_deadline_misses_total";
+pub const LOAD_DURATION: &str = "imle_vla_load_duration_seconds";
+pub const WARMUP_DURATION: &str = "imle_vla_warmup_duration_seconds";
+pub const BUILD_INFO: &str = "imle_vla_build_info";
+pub const MODEL_INFO: &str = "imle_vla_model_info";
+pub const HEAP_IN_USE_BYTES: &str = "imle_vla_heap_in_use_bytes";
+pub const HEAP_FREE_BYTES: &str = "imle_vla_heap_free_bytes";
+// The standard process collector's names (rendered by `process`).
+pub const PROCESS_CPU_SECONDS_TOTAL: &str = "process_cpu_seconds_total";
+pub const PROCESS_RESIDENT_MEMORY_BYTES: &str = "process_resident_memory_bytes";
+pub const PROCESS_VIRTUAL_MEMORY_BYTES: &str = "process_virtual_memory_bytes";
+pub const PROCESS_OPEN_FDS: &str = "process_open_fds";
+pub const PROCESS_MAX_FDS: &str = "process_max_fds";
+pub const PROCESS_START_TIME_SECONDS: &str = "process_start_time_seconds";
+pub const PROCESS_THREADS: &str = "process_threads";
+
+/// The `head` label of a request that failed before it named a head (its body did not decode).
+pub const HEAD_UNRESOLVED: &str = "unresolved";
+/// The `head` label of a request that named a head the model does not have.
+pub const HEAD_UNKNOWN: &str = "unknown";
+/// The `head_version` of `imle_vla_model_info`: heads carry no version yet (they are fixed at
+/// start-up; issue 19 part 2 adds live replacement and versions), so every head is version "1".
+pub const UNVERSIONED_HEAD: &str = "1";
+
+/// Where a request's deadline passed (the `stage` label of `imle_vla_deadline_misses_total`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DeadlineStage {
+    /// During decoding and preprocessing: answered DEADLINE_EXCEEDED, not queued.
+    Preprocess,
+    /// While waiting in the batch queue: answered DEADLINE_EXCEEDED, not run.
+    Queue,
+    /// The request ran and was answered OK, but after its deadline.
+    Late,
+    /// The transport ended the call at its deadline before the server answered: tonic enforces
+    /// gRPC's `grpc-timeout` itself (the request is counted CANCELLED in `imle_vla_requests_total`).
+    Transport,
+}
+
+impl DeadlineStage {
+    /// Every stage (each head's counters start at 0 for all of them).
+    pub const ALL: [DeadlineStage; 4] =
+        [Self::Preprocess, Self::Queue, Self::Late, Self::Transport];
+
+    /// The label value.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Preprocess => "preprocess",
+            Self::Queue => "queue",
+            Self::Late => "late",
+            Self::Transport => "transport",
+        }
+    }
+}
 
 /// Latency buckets (seconds): 100 us to 10 s, dense where a robot's control loop cares.
 const LATENCY_BUCKETS: &[f64] = &[
@@ -125,7 +188,8 @@ const UPKEEP_EVERY: u64 = 1024;
 pub struct Metrics {
     recorder: PrometheusRecorder,
     handle: PrometheusHandle,
-    windows: Mutex<HashMap<String, Window>>,
+    /// Per (model, head).
+    windows: Mutex<HashMap<(String, String), Window>>,
     finished: AtomicU64,
 }
 
@@ -160,6 +224,7 @@ impl Metrics {
             finished: AtomicU64::new(0),
         };
         m.describe();
+        m.gauge(BUILD_INFO, build_labels()).set(1.0);
         // Gauges that exist from the start, so a scrape of an idle server shows them at 0.
         m.gauge(QUEUE_DEPTH, vec![]).set(0.0);
         for t in [Transport::Grpc, Transport::Websocket] {
@@ -174,7 +239,7 @@ impl Metrics {
         r.describe_counter(
             REQUESTS_TOTAL.into(),
             None,
-            "Requests finished, by head, transport and status code.".into(),
+            "Requests finished, by model, head, transport and status code.".into(),
         );
         r.describe_histogram(
             REQUEST_DURATION.into(),
@@ -184,7 +249,9 @@ impl Metrics {
         r.describe_histogram(
             QUEUE_DURATION.into(),
             None,
-            "Time a request waited in the batch queue, seconds.".into(),
+            "Time from admission to the batch queue to the start of the batch it ran in, by model \
+             and head, seconds."
+                .into(),
         );
         r.describe_histogram(
             BACKBONE_DURATION.into(),
@@ -253,6 +320,36 @@ impl Metrics {
             None,
             "Oldest recording files removed to stay within --record-max-mb.".into(),
         );
+        r.describe_counter(
+            DEADLINE_MISSES_TOTAL.into(),
+            None,
+            "Requests whose deadline passed, by model, head and stage (preprocess, queue: \
+             answered DEADLINE_EXCEEDED; late: answered OK after it; transport: the call was \
+             ended at its gRPC deadline first)."
+                .into(),
+        );
+        r.describe_gauge(
+            LOAD_DURATION.into(),
+            None,
+            "Time to load the model from its checkpoint, seconds.".into(),
+        );
+        r.describe_gauge(
+            WARMUP_DURATION.into(),
+            None,
+            "Time the warm-up took before the server reported ready, seconds.".into(),
+        );
+        r.describe_gauge(
+            BUILD_INFO.into(),
+            None,
+            "Always 1; the labels name the server build (version, cargo features, profile).".into(),
+        );
+        r.describe_gauge(
+            MODEL_INFO.into(),
+            None,
+            "Always 1, one series per head served; the labels name the model, head, head \
+             version, device and dtype."
+                .into(),
+        );
     }
 
     fn counter(&self, name: &'static str, labels: Vec<Label>) -> metrics::Counter {
@@ -268,26 +365,76 @@ impl Metrics {
             .register_histogram(&Key::from_parts(name, labels), &META)
     }
 
+    /// The model is loaded: its info series (one per head), and its deadline-miss counters at 0
+    /// so that `rate()` sees the first miss.
+    pub fn model_loaded(&self, meta: &ModelMetadata) {
+        let or_unknown = |s: &str| {
+            if s.is_empty() {
+                "unknown".to_string()
+            } else {
+                s.to_string()
+            }
+        };
+        for h in &meta.heads {
+            self.gauge(
+                MODEL_INFO,
+                vec![
+                    Label::new("model", meta.model_id.clone()),
+                    Label::new("head", h.name.clone()),
+                    Label::new("head_version", UNVERSIONED_HEAD),
+                    Label::new("device", or_unknown(&meta.device)),
+                    Label::new("dtype", or_unknown(&meta.dtype)),
+                ],
+            )
+            .set(1.0);
+            for stage in DeadlineStage::ALL {
+                self.counter(
+                    DEADLINE_MISSES_TOTAL,
+                    deadline_labels(&meta.model_id, &h.name, stage),
+                )
+                .increment(0);
+            }
+        }
+    }
+
+    /// Loading `model` took `took` (measured by whoever loaded it).
+    pub fn load_done(&self, model: &str, took: Duration) {
+        self.gauge(LOAD_DURATION, vec![Label::new("model", model.to_string())])
+            .set(took.as_secs_f64());
+    }
+
+    /// Warming `model` up took `took`.
+    pub fn warmup_done(&self, model: &str, took: Duration) {
+        self.gauge(
+            WARMUP_DURATION,
+            vec![Label::new("model", model.to_string())],
+        )
+        .set(took.as_secs_f64());
+    }
+
     /// One finished request (any outcome). `status` is the gRPC code name, e.g. "OK".
     pub fn request_finished(
         &self,
+        model: &str,
         head: &str,
         transport: Transport,
         status: &str,
         total: Duration,
     ) {
+        let model = Label::new("model", model.to_string());
         let head = Label::new("head", head.to_string());
         let tr = Label::new("transport", transport.as_str());
         self.counter(
             REQUESTS_TOTAL,
             vec![
+                model.clone(),
                 head.clone(),
                 tr.clone(),
                 Label::new("status", status.to_string()),
             ],
         )
         .increment(1);
-        self.histogram(REQUEST_DURATION, vec![head, tr])
+        self.histogram(REQUEST_DURATION, vec![model, head, tr])
             .record(total.as_secs_f64());
         // The exporter buffers every histogram sample until a scrape or an upkeep folds it into
         // the buckets: unscraped, that buffer grew by ~40 bytes per request for good.
@@ -296,9 +443,16 @@ impl Metrics {
         }
     }
 
-    pub fn queue_wait(&self, wait: Duration) {
-        self.histogram(QUEUE_DURATION, vec![])
+    /// A request of `head` waited `wait` from admission to the start of its batch.
+    pub fn queue_wait(&self, model: &str, head: &str, wait: Duration) {
+        self.histogram(QUEUE_DURATION, model_head(model, head))
             .record(wait.as_secs_f64());
+    }
+
+    /// A request's deadline passed at `stage`.
+    pub fn deadline_missed(&self, model: &str, head: &str, stage: DeadlineStage) {
+        self.counter(DEADLINE_MISSES_TOTAL, deadline_labels(model, head, stage))
+            .increment(1);
     }
 
     /// One backbone pass over `size` requests.
@@ -309,14 +463,16 @@ impl Metrics {
     }
 
     /// One successful inference of `head` that produced `actions` action steps.
-    pub fn inference_done(&self, head: &str, head_s: f64, actions: u64) {
-        let label = || vec![Label::new("head", head.to_string())];
+    pub fn inference_done(&self, model: &str, head: &str, head_s: f64, actions: u64) {
+        let label = || model_head(model, head);
         self.histogram(HEAD_DURATION, label()).record(head_s);
         self.counter(FORWARD_PASSES_TOTAL, label()).increment(1);
         self.counter(ACTIONS_TOTAL, label()).increment(actions);
         let now = Instant::now();
         let mut windows = self.windows.lock().unwrap_or_else(|e| e.into_inner());
-        let w = windows.entry(head.to_string()).or_default();
+        let w = windows
+            .entry((model.to_string(), head.to_string()))
+            .or_default();
         w.record(now, actions);
         let (hz, aps) = w.rates();
         drop(windows);
@@ -376,28 +532,72 @@ impl Metrics {
             .increment(1);
     }
 
-    /// Prometheus text. The rate gauges are refreshed first so an idle server decays to 0.
+    /// Prometheus text. The rate gauges are refreshed first so an idle server decays to 0; the
+    /// process figures are read now (`process`).
     pub fn render(&self) -> String {
         let now = Instant::now();
-        let rates: Vec<(String, f64, f64)> = {
+        let rates: Vec<((String, String), f64, f64)> = {
             let mut windows = self.windows.lock().unwrap_or_else(|e| e.into_inner());
             windows
                 .iter_mut()
-                .map(|(head, w)| {
+                .map(|(key, w)| {
                     w.prune(now);
                     let (hz, aps) = w.rates();
-                    (head.clone(), hz, aps)
+                    (key.clone(), hz, aps)
                 })
                 .collect()
         };
-        for (head, hz, aps) in rates {
-            self.gauge(INFERENCE_HZ, vec![Label::new("head", head.clone())])
-                .set(hz);
-            self.gauge(ACTION_THROUGHPUT, vec![Label::new("head", head)])
+        for ((model, head), hz, aps) in rates {
+            self.gauge(INFERENCE_HZ, model_head(&model, &head)).set(hz);
+            self.gauge(ACTION_THROUGHPUT, model_head(&model, &head))
                 .set(aps);
         }
-        self.handle.render()
+        let mut text = self.handle.render();
+        process::render(&process::sample(), &mut text);
+        text
     }
+}
+
+fn model_head(model: &str, head: &str) -> Vec<Label> {
+    vec![
+        Label::new("model", model.to_string()),
+        Label::new("head", head.to_string()),
+    ]
+}
+
+fn deadline_labels(model: &str, head: &str, stage: DeadlineStage) -> Vec<Label> {
+    let mut l = model_head(model, head);
+    l.push(Label::new("stage", stage.as_str()));
+    l
+}
+
+/// The labels of `imle_vla_build_info`: the crate version, the cargo features that change what
+/// runs (`cuda`, `mkl`; "none" without), and the build profile.
+fn build_labels() -> Vec<Label> {
+    let features: Vec<&str> = [
+        ("cuda", cfg!(feature = "cuda")),
+        ("mkl", cfg!(feature = "mkl")),
+    ]
+    .into_iter()
+    .filter_map(|(f, on)| on.then_some(f))
+    .collect();
+    let features = if features.is_empty() {
+        "none".to_string()
+    } else {
+        features.join(",")
+    };
+    vec![
+        Label::new("version", env!("CARGO_PKG_VERSION")),
+        Label::new("features", features),
+        Label::new(
+            "profile",
+            if cfg!(debug_assertions) {
+                "debug"
+            } else {
+                "release"
+            },
+        ),
+    ]
 }
 
 /// Reads one sample from Prometheus text: the value of the line `name{labels}` (or `name` with no
@@ -422,16 +622,19 @@ mod tests {
     #[test]
     fn renders_names_buckets_and_counts() {
         let m = Metrics::new();
-        m.request_finished("flow", Transport::Grpc, "OK", Duration::from_millis(3));
-        m.request_finished("flow", Transport::Grpc, "OK", Duration::from_millis(4));
+        m.request_finished("m", "flow", Transport::Grpc, "OK", Duration::from_millis(3));
+        m.request_finished("m", "flow", Transport::Grpc, "OK", Duration::from_millis(4));
         m.request_finished(
+            "m",
             "cimle",
             Transport::Http,
             "INVALID_ARGUMENT",
             Duration::from_millis(1),
         );
         m.batch_ran(3, 0.002);
-        m.inference_done("flow", 0.001, 10);
+        m.inference_done("m", "flow", 0.001, 10);
+        m.queue_wait("m", "flow", Duration::from_micros(300));
+        m.deadline_missed("m", "flow", DeadlineStage::Queue);
         m.stream_opened(Transport::Grpc);
         m.set_queue_depth(5);
         let text = m.render();
@@ -439,7 +642,7 @@ mod tests {
             sample(
                 &text,
                 REQUESTS_TOTAL,
-                "head=\"flow\",transport=\"grpc\",status=\"OK\""
+                "model=\"m\",head=\"flow\",transport=\"grpc\",status=\"OK\""
             ),
             Some(2.0)
         );
@@ -447,29 +650,89 @@ mod tests {
             sample(
                 &text,
                 REQUESTS_TOTAL,
-                "head=\"cimle\",transport=\"http\",status=\"INVALID_ARGUMENT\""
+                "model=\"m\",head=\"cimle\",transport=\"http\",status=\"INVALID_ARGUMENT\""
             ),
             Some(1.0)
         );
         // Explicit buckets: histograms, not summaries.
-        assert!(text.contains("imle_vla_request_duration_seconds_bucket{head=\"flow\",transport=\"grpc\",le=\"0.005\"} 2"), "{text}");
+        assert!(text.contains("imle_vla_request_duration_seconds_bucket{model=\"m\",head=\"flow\",transport=\"grpc\",le=\"0.005\"} 2"), "{text}");
         assert!(
             text.contains("imle_vla_batch_size_bucket{le=\"4\"} 1"),
             "{text}"
         );
         assert_eq!(sample(&text, BATCHES_TOTAL, ""), Some(1.0));
-        assert_eq!(sample(&text, ACTIONS_TOTAL, "head=\"flow\""), Some(10.0));
         assert_eq!(
-            sample(&text, FORWARD_PASSES_TOTAL, "head=\"flow\""),
+            sample(&text, ACTIONS_TOTAL, "model=\"m\",head=\"flow\""),
+            Some(10.0)
+        );
+        assert_eq!(
+            sample(&text, FORWARD_PASSES_TOTAL, "model=\"m\",head=\"flow\""),
             Some(1.0)
         );
-        assert_eq!(sample(&text, INFERENCE_HZ, "head=\"flow\""), Some(0.1));
-        assert_eq!(sample(&text, ACTION_THROUGHPUT, "head=\"flow\""), Some(1.0));
+        assert_eq!(
+            sample(&text, INFERENCE_HZ, "model=\"m\",head=\"flow\""),
+            Some(0.1)
+        );
+        assert_eq!(
+            sample(&text, ACTION_THROUGHPUT, "model=\"m\",head=\"flow\""),
+            Some(1.0)
+        );
         assert_eq!(sample(&text, QUEUE_DEPTH, ""), Some(5.0));
+        assert!(
+            text.contains(
+                "imle_vla_queue_duration_seconds_bucket{model=\"m\",head=\"flow\",le=\"0.0005\"} 1"
+            ),
+            "{text}"
+        );
+        assert_eq!(
+            sample(
+                &text,
+                DEADLINE_MISSES_TOTAL,
+                "model=\"m\",head=\"flow\",stage=\"queue\""
+            ),
+            Some(1.0)
+        );
         assert_eq!(sample(&text, OPEN_STREAMS, "transport=\"grpc\""), Some(1.0));
         assert_eq!(
             sample(&text, OPEN_STREAMS, "transport=\"websocket\""),
             Some(0.0)
+        );
+    }
+
+    #[test]
+    fn info_series_and_zeroed_deadline_counters_for_every_head() {
+        let m = Metrics::new();
+        let mut meta = crate::serve::testing::test_metadata();
+        meta.device = "cpu".into();
+        meta.dtype = String::new();
+        m.model_loaded(&meta);
+        m.load_done("fake-model", Duration::from_millis(1500));
+        let text = m.render();
+        for head in ["cimle", "flow"] {
+            let labels = format!(
+                "model=\"fake-model\",head=\"{head}\",head_version=\"1\",device=\"cpu\",dtype=\"unknown\""
+            );
+            assert_eq!(sample(&text, MODEL_INFO, &labels), Some(1.0), "{text}");
+            for stage in DeadlineStage::ALL {
+                let labels = format!(
+                    "model=\"fake-model\",head=\"{head}\",stage=\"{}\"",
+                    stage.as_str()
+                );
+                assert_eq!(sample(&text, DEADLINE_MISSES_TOTAL, &labels), Some(0.0));
+            }
+        }
+        assert_eq!(
+            sample(&text, LOAD_DURATION, "model=\"fake-model\""),
+            Some(1.5)
+        );
+        let build = text
+            .lines()
+            .find(|l| l.starts_with("imle_vla_build_info{"))
+            .expect("build info");
+        assert!(
+            build.contains(&format!("version=\"{}\"", env!("CARGO_PKG_VERSION")))
+                && build.ends_with("} 1"),
+            "{build}"
         );
     }
 

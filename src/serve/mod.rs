@@ -24,6 +24,7 @@ pub mod model;
 pub mod msgpack_numpy;
 pub mod openpi_ws;
 pub mod pipeline;
+pub mod process;
 pub mod record;
 pub mod server;
 /// A stand-in model for tests; not in the shipped binary (the `test-support` feature, which the

@@ -420,12 +420,7 @@ async fn session<M: PolicyModel>(mut socket: WebSocket, state: Arc<AppState<M>>)
         let req = match request {
             Ok(r) => r,
             Err(e) => {
-                state.metrics.request_finished(
-                    &state.model.metadata().default_head,
-                    Transport::Websocket,
-                    e.code_name(),
-                    start.elapsed(),
-                );
+                pipeline::unresolved_failure(&state, Transport::Websocket, &e, start);
                 fail(&mut socket, e).await;
                 return;
             }

@@ -12,7 +12,7 @@ use super::auth::Auth;
 use super::batcher::{Batcher, SessionId};
 use super::decode_budget::{self, DecodeBudget};
 use super::error::ServeError;
-use super::metrics::{Metrics, Transport};
+use super::metrics::{self, DeadlineStage, Metrics, Transport};
 use super::model::PolicyModel;
 use super::pb;
 use super::record::{Entry, Recorder, SessionKey};
@@ -188,17 +188,25 @@ impl Answer {
 /// client went away (then as CANCELLED).
 struct Accounting<'a> {
     metrics: &'a Metrics,
+    model: &'a str,
     head: String,
     transport: Transport,
     received: Instant,
+    /// The earlier of the request's and the transport's deadlines.
+    deadline: Option<Instant>,
     done: bool,
 }
 
 impl Accounting<'_> {
     fn finish(&mut self, status: &str) {
         self.done = true;
-        self.metrics
-            .request_finished(&self.head, self.transport, status, self.received.elapsed());
+        self.metrics.request_finished(
+            self.model,
+            &self.head,
+            self.transport,
+            status,
+            self.received.elapsed(),
+        );
     }
 }
 
@@ -206,22 +214,46 @@ impl Drop for Accounting<'_> {
     fn drop(&mut self) {
         if !self.done {
             self.metrics.request_finished(
+                self.model,
                 &self.head,
                 self.transport,
                 "CANCELLED",
                 self.received.elapsed(),
             );
+            // Dropped at its deadline: the transport gave up on it (tonic's grpc-timeout).
+            if self.deadline.is_some_and(|d| d <= Instant::now()) {
+                self.metrics
+                    .deadline_missed(self.model, &self.head, DeadlineStage::Transport);
+            }
         }
     }
 }
 
-/// The head label for metrics: a known head name, else "unknown" (client-chosen strings must not
-/// create unbounded label values).
+/// The head label for metrics: a known head name (the default one for a request that names
+/// none), else `metrics::HEAD_UNKNOWN` (client-chosen strings must not create unbounded label
+/// values).
 pub fn metric_head(requested: &str, meta: &crate::engine::ModelMetadata) -> String {
     match validation::resolve_head(meta, Some(requested)) {
         Ok(i) => meta.heads[i].name.clone(),
-        Err(_) => "unknown".to_string(),
+        Err(_) => metrics::HEAD_UNKNOWN.to_string(),
     }
+}
+
+/// Accounts a request that failed before it named a head (its body did not decode): under
+/// `metrics::HEAD_UNRESOLVED`, not under the default head it never asked for.
+pub fn unresolved_failure<M: PolicyModel>(
+    state: &AppState<M>,
+    transport: Transport,
+    error: &ServeError,
+    received: Instant,
+) {
+    state.metrics.request_finished(
+        &state.model.metadata().model_id,
+        metrics::HEAD_UNRESOLVED,
+        transport,
+        error.code_name(),
+        received.elapsed(),
+    );
 }
 
 /// Run one request through validation, preparation and the batcher. `received` is when the
@@ -249,9 +281,14 @@ pub async fn infer<M: PolicyModel>(
     });
     let mut acct = Accounting {
         metrics: &state.metrics,
+        model: &state.model.metadata().model_id,
         head: metric_head(&req.head, state.model.metadata()),
         transport,
         received,
+        deadline: earlier(
+            (req.deadline_ms > 0).then(|| received + Duration::from_millis(req.deadline_ms.into())),
+            transport_deadline,
+        ),
         done: false,
     };
     let mut timings = Timings::default();
@@ -301,6 +338,13 @@ pub async fn infer<M: PolicyModel>(
     }
 }
 
+fn earlier(a: Option<Instant>, b: Option<Instant>) -> Option<Instant> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    }
+}
+
 fn unix_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -314,10 +358,15 @@ pub fn refuse<M: PolicyModel>(
     transport: Transport,
     error: ServeError,
 ) -> Answer {
-    let head = metric_head(&req.head, state.model.metadata());
-    state
-        .metrics
-        .request_finished(&head, transport, error.code_name(), Duration::ZERO);
+    let meta = state.model.metadata();
+    let head = metric_head(&req.head, meta);
+    state.metrics.request_finished(
+        &meta.model_id,
+        &head,
+        transport,
+        error.code_name(),
+        Duration::ZERO,
+    );
     Answer {
         request_id: req.request_id,
         head,
@@ -341,10 +390,7 @@ async fn run<M: PolicyModel>(
     }
     let head = metric_head(&req.head, state.model.metadata());
     let v = validate::request(req, state.model.metadata(), &state.limits, received)?;
-    let deadline = match (v.deadline, transport_deadline) {
-        (Some(a), Some(b)) => Some(a.min(b)),
-        (a, b) => a.or(b),
-    };
+    let deadline = earlier(v.deadline, transport_deadline);
     let model = state.model.clone();
     let pixels = decode_budget::encoded_pixels(v.obs.images.values());
     let decoding = state.decode.acquire(pixels).await;
@@ -354,7 +400,11 @@ async fn run<M: PolicyModel>(
         .await
         .map_err(|_| ServeError::internal("request preparation failed"))??;
     drop(decoding);
+    let model_id = &state.model.metadata().model_id;
     if deadline.is_some_and(|d| d <= Instant::now()) {
+        state
+            .metrics
+            .deadline_missed(model_id, &head, DeadlineStage::Preprocess);
         return Err(ServeError::new(
             Code::DeadlineExceeded,
             "deadline passed during preprocessing; not run",
@@ -365,7 +415,23 @@ async fn run<M: PolicyModel>(
         .await
         .map_err(|_| ServeError::internal("the model thread dropped the request"))?;
     timings.queue_s = done.queue_wait.as_secs_f64();
+    // Every miss is counted here or in `Accounting`'s drop, with no await in between the count
+    // and the accounting: once per request, whoever notices first.
+    if let Err(e) = &done.result {
+        // The batcher answers DEADLINE_EXCEEDED only for a request that expired in its queue.
+        if e.code == Code::DeadlineExceeded {
+            state
+                .metrics
+                .deadline_missed(model_id, &head, DeadlineStage::Queue);
+        }
+    }
     let r = done.result?;
+    // Answered, but too late for the robot that set the deadline.
+    if deadline.is_some_and(|d| d < Instant::now()) {
+        state
+            .metrics
+            .deadline_missed(model_id, &head, DeadlineStage::Late);
+    }
     timings.backbone_s = r.backbone_s;
     timings.head_s = r.head_s;
     Ok(r)

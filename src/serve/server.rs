@@ -55,6 +55,9 @@ pub struct ServeConfig {
     pub max_streams_per_connection: u32,
     /// Keep every answered request as a LeRobot dataset (`--record DIR`).
     pub record: Option<super::record::RecordConfig>,
+    /// How long loading the model took, when the caller measured it (`serve` does): reported as
+    /// `imle_vla_load_duration_seconds`.
+    pub load_time: Option<Duration>,
 }
 
 impl Default for ServeConfig {
@@ -75,6 +78,7 @@ impl Default for ServeConfig {
             header_read_timeout: Duration::from_secs(10),
             max_streams_per_connection: 256,
             record: None,
+            load_time: None,
         }
     }
 }
@@ -250,6 +254,11 @@ pub async fn start<M: PolicyModel>(
     );
 
     let metrics = Arc::new(Metrics::new());
+    let meta = model.metadata();
+    metrics.model_loaded(meta);
+    if let Some(took) = config.load_time {
+        metrics.load_done(&meta.model_id, took);
+    }
     let batcher = batcher::Batcher::start(model.clone(), config.batcher.clone(), metrics.clone())
         .context("starting model threads")?;
     let auth = Auth::new(config.api_key.clone(), config.protect_health);
@@ -377,9 +386,13 @@ pub async fn start<M: PolicyModel>(
         if *warm_trigger.borrow() {
             return Ok(());
         }
+        let took = t0.elapsed();
+        warm_state
+            .metrics
+            .warmup_done(&warm_state.model.metadata().model_id, took);
         warm_state.set_warm();
         set_health::<M>(&warm_reporter, ServingStatus::Serving).await;
-        tracing::info!(seconds = t0.elapsed().as_secs_f64(), "model warm; serving");
+        tracing::info!(seconds = took.as_secs_f64(), "model warm; serving");
         Ok(())
     });
 

@@ -49,6 +49,8 @@ pub fn test_metadata() -> ModelMetadata {
         max_prompt_tokens: 48,
         max_flow_steps: 10,
         robot: "droid".into(),
+        device: "cpu".into(),
+        dtype: "f32".into(),
         ..Default::default()
     }
 }

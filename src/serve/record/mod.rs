@@ -131,10 +131,19 @@ impl Recorder {
         anyhow::ensure!(config.max_bytes > 0, "--record-max-mb must be at least 1");
         let writer = writer::Writer::open(&config, meta, metrics.clone())
             .with_context(|| format!("opening the recording in {}", config.dir.display()))?;
-        let (tx, rx) = mpsc::sync_channel(config.queue.max(1));
+        Self::with_writer(config.queue, metrics, move |rx| writer.run(rx))
+    }
+
+    /// The handle over a queue of `queue` entries that `write` drains on its own thread.
+    fn with_writer(
+        queue: usize,
+        metrics: Arc<Metrics>,
+        write: impl FnOnce(mpsc::Receiver<Box<Entry>>) + Send + 'static,
+    ) -> anyhow::Result<Self> {
+        let (tx, rx) = mpsc::sync_channel(queue.max(1));
         let thread = std::thread::Builder::new()
             .name("imle-record".into())
-            .spawn(move || writer.run(rx))
+            .spawn(move || write(rx))
             .context("starting the recording thread")?;
         metrics.record_dropped_init();
         Ok(Self {
@@ -171,5 +180,98 @@ impl Recorder {
 impl Drop for Recorder {
     fn drop(&mut self) {
         self.shutdown();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::serve::metrics::{sample, RECORD_DROPPED_TOTAL, RECORD_FRAMES_TOTAL};
+    use std::time::Instant;
+
+    fn entry(i: usize) -> Entry {
+        Entry {
+            request: pb::InferRequest {
+                request_id: format!("r{i}"),
+                ..Default::default()
+            },
+            result: InferResult {
+                actions: vec![0.0; 4],
+                horizon: 2,
+                action_dim: 2,
+                head: "cimle".into(),
+                batch_size: 1,
+                backbone_s: 0.0,
+                head_s: 0.0,
+            },
+            session: SessionKey::single(),
+            transport: Transport::Grpc,
+            received_unix_ms: 0,
+            timings: Default::default(),
+            model_id: "m".into(),
+        }
+    }
+
+    fn dropped(m: &Metrics, reason: &str) -> Option<f64> {
+        sample(
+            &m.render(),
+            RECORD_DROPPED_TOTAL,
+            &format!("reason=\"{reason}\""),
+        )
+    }
+
+    /// A writer stuck on a slow disk must cost serving nothing: entries past the queue are
+    /// dropped and counted at once, the queued ones still reach the writer when it moves again.
+    #[test]
+    fn a_full_queue_drops_and_counts_instead_of_blocking() {
+        const QUEUE: usize = 3;
+        const SENT: usize = 50;
+        let metrics = Arc::new(Metrics::new());
+        let (release, stuck) = mpsc::channel::<()>();
+        let (got_tx, got) = mpsc::channel::<Vec<String>>();
+        let recorder = Arc::new(
+            Recorder::with_writer(QUEUE, metrics.clone(), move |rx| {
+                let _ = stuck.recv();
+                let ids = rx.iter().map(|e| e.request.request_id.clone()).collect();
+                let _ = got_tx.send(ids);
+            })
+            .unwrap(),
+        );
+        assert_eq!(dropped(&metrics, "queue_full"), Some(0.0));
+        // On another thread, so a `record` that blocked would fail the test instead of hanging it.
+        let (done_tx, done) = mpsc::channel();
+        let r = recorder.clone();
+        std::thread::spawn(move || {
+            let t0 = Instant::now();
+            for i in 0..SENT {
+                r.record(entry(i));
+            }
+            let _ = done_tx.send(t0.elapsed());
+        });
+        let took = done
+            .recv_timeout(Duration::from_secs(10))
+            .expect("record() blocked on a full queue");
+        assert!(
+            took < Duration::from_secs(2),
+            "{SENT} records took {took:?}"
+        );
+        assert_eq!(dropped(&metrics, "queue_full"), Some((SENT - QUEUE) as f64));
+        // Nothing was written: the frame counter is the writer's, not the queue's.
+        assert_eq!(
+            sample(&metrics.render(), RECORD_FRAMES_TOTAL, ""),
+            Some(0.0)
+        );
+
+        release.send(()).unwrap();
+        recorder.shutdown();
+        let ids = got.recv_timeout(Duration::from_secs(10)).unwrap();
+        let first: Vec<String> = (0..QUEUE).map(|i| format!("r{i}")).collect();
+        assert_eq!(
+            ids, first,
+            "the queued entries, oldest first, reach the writer"
+        );
+        // After shutdown an entry has nowhere to go: dropped as `stopped`, still not blocking.
+        recorder.record(entry(SENT));
+        assert_eq!(dropped(&metrics, "stopped"), Some(1.0));
     }
 }

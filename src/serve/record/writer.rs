@@ -18,7 +18,7 @@ use super::dataset::{self, EpisodeMeta, Placement, Row};
 use super::{Entry, RecordConfig, SessionKey};
 use crate::engine::{ImageData, ModelMetadata};
 use crate::preprocess::image::{decode, resize_with_pad, RgbImage};
-use crate::serve::metrics::Metrics;
+use crate::serve::metrics::{self, Metrics};
 use crate::serve::pb;
 
 const INDEX_FILE: &str = "meta/imle_vla_recording.json";
@@ -233,7 +233,8 @@ impl Writer {
             request: dataset::encode_request(&e.request),
             request_id: e.request.request_id.clone(),
             head: r.head.clone(),
-            head_version: String::new(),
+            // The version `imle_vla_model_info` names (heads are not versioned yet).
+            head_version: metrics::UNVERSIONED_HEAD.to_string(),
             model_id: e.model_id,
             transport: e.transport.as_str().to_string(),
             seed,
