@@ -52,6 +52,10 @@ fn both_heads_answer_with_the_robot_shape() {
     let m = e.metadata().clone();
     assert_eq!(m.robot, "droid");
     assert_eq!(m.action_dim, 8);
+    // Where and in what precision it runs (`imle_vla_model_info`): the CPU build, f32.
+    if !cfg!(feature = "cuda") {
+        assert_eq!((m.device.as_str(), m.dtype.as_str()), ("cpu", "f32"));
+    }
     for head in ["cimle", "flow"] {
         let o = obs(&e, 1);
         let r = e.prepare(&o, &params(head, 3)).unwrap();
