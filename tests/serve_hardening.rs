@@ -394,6 +394,20 @@ async fn undecodable_protobuf_is_invalid_argument_and_the_connection_serves_on()
     // The same connection serves the next good request.
     let mut c = imle_vla::serve::pb::policy_service_client::PolicyServiceClient::new(channel);
     assert!(c.infer_once(good_request()).await.is_ok());
+    // The stream's bad frame named no head: `unresolved`, not the default head. (The unary one
+    // is answered by tonic before the server sees a request: not counted.)
+    let text = http(h.http_addr, "GET", "/metrics", &[], b"").await.body;
+    let count = |head: &str| {
+        imle_vla::serve::metrics::sample(
+            &text,
+            "imle_vla_requests_total",
+            &format!(
+                "model=\"fake-model\",head=\"{head}\",transport=\"grpc\",status=\"INVALID_ARGUMENT\""
+            ),
+        )
+    };
+    assert_eq!(count("unresolved"), Some(1.0), "{text}");
+    assert_eq!(count("cimle"), None, "{text}");
     h.shutdown().await.unwrap();
 }
 

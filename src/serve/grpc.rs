@@ -109,6 +109,9 @@ enum Inbound {
     Refuse(pb::InferRequest),
     /// The stream ends with this status.
     End(Status),
+    /// A frame that did not decode: counted as a request that named no head, then the stream
+    /// ends with this status.
+    Undecodable(Status),
 }
 
 enum Reader {
@@ -141,9 +144,10 @@ fn inbound_events(
                     }
                     // A frame that does not decode (or is over the size limit) ends the stream
                     // with its status; the process serves on.
-                    Some(Some(Err(status))) => {
-                        Some((Inbound::End(as_invalid_argument(status)), Reader::Done))
-                    }
+                    Some(Some(Err(status))) => Some((
+                        Inbound::Undecodable(as_invalid_argument(status)),
+                        Reader::Done,
+                    )),
                 }
             }
             Reader::Draining(inbound, left) => drain(inbound, left),
@@ -214,6 +218,16 @@ impl<M: PolicyModel> PolicyService for GrpcPolicy<M> {
                             Ok(answer.to_pb(&model_id))
                         }
                         Inbound::End(status) => Err(status),
+                        Inbound::Undecodable(status) => {
+                            let e = ServeError::new(status.code(), status.message());
+                            pipeline::unresolved_failure(
+                                &state,
+                                Transport::Grpc,
+                                &e,
+                                Instant::now(),
+                            );
+                            Err(status)
+                        }
                     }
                 }
             })
