@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Soak benchmark: `imle-vla serve` on the built-in model in its own process, 32 robots (each its
 # own gRPC connection and Infer stream, closed loop) for 10 minutes, the server's RSS sampled
-# every 10 s. Fails on any failed request or when RSS grows 5% or more after the first minute.
+# every 10 s, with its live heap and the allocator's free bytes (from /metrics) beside it. Fails on any failed request or when RSS grows 5% or more after the first minute.
 #
 #   scripts/soak.sh                      # 32 robots, 600 s
 #   ROBOTS=8 DURATION_S=60 WARMUP_S=10 scripts/soak.sh   # shorter
@@ -27,5 +27,5 @@ for _ in $(seq 1 600); do
 done
 echo "machine: $(nproc) cores; load average before: $(cut -d' ' -f1-3 /proc/loadavg)"
 "$BIN" soak --addr "127.0.0.1:$PORT" --pid "$SERVER" --robots "$ROBOTS" --seconds "$DURATION" \
-  --warmup-s "$WARMUP"
+  --warmup-s "$WARMUP" --metrics-addr "127.0.0.1:$((PORT + 1))"
 echo "load average after: $(cut -d' ' -f1-3 /proc/loadavg)"

@@ -489,6 +489,10 @@ pub struct SoakArgs {
     /// Seconds between RSS samples.
     #[arg(long, default_value_t = 10.0)]
     pub sample_s: f64,
+    /// The server's HTTP address: each sample also reads its live heap and the allocator's free
+    /// bytes from /metrics, beside RSS.
+    #[arg(long)]
+    pub metrics_addr: Option<std::net::SocketAddr>,
     #[arg(long, default_value = "cimle")]
     pub head: String,
     /// Most RSS growth after warm-up accepted, percent.

@@ -168,6 +168,7 @@ async fn soak_cmd(args: SoakArgs) -> anyhow::Result<()> {
         args.pid,
         Duration::from_secs_f64(args.warmup_s),
         Duration::from_secs_f64(args.sample_s),
+        args.metrics_addr,
     )
     .await?;
     let mib = |b: u64| b as f64 / (1 << 20) as f64;
@@ -190,6 +191,25 @@ async fn soak_cmd(args: SoakArgs) -> anyhow::Result<()> {
         r.growth() * 100.0,
         args.max_growth_pct
     );
+    // The live heap from the baseline to the end, beside RSS: growth here is data kept.
+    let warm_s = args.warmup_s;
+    let heap: Vec<(f64, f64)> = r
+        .heap_samples
+        .iter()
+        .filter(|s| s.at >= warm_s)
+        .filter_map(|s| s.heap)
+        .collect();
+    if let (Some(&(w_used, w_free)), Some(&(f_used, f_free))) = (heap.first(), heap.last()) {
+        let m = |b: f64| b / (1 << 20) as f64;
+        println!(
+            "soak: heap_in_use_after_warmup={:.1} MiB heap_in_use_final={:.1} MiB heap_growth={:+.2}% heap_free_after_warmup={:.1} MiB heap_free_final={:.1} MiB",
+            m(w_used),
+            m(f_used),
+            (f_used / w_used.max(1.0) - 1.0) * 100.0,
+            m(w_free),
+            m(f_free)
+        );
+    }
     anyhow::ensure!(r.load.errors == 0, "{} requests failed", r.load.errors);
     anyhow::ensure!(
         r.growth() * 100.0 < args.max_growth_pct,

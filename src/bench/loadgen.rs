@@ -244,12 +244,46 @@ pub fn rss_bytes(pid: u32) -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// The allocator's figures a server exports (`imle_vla_heap_in_use_bytes`,
+/// `imle_vla_heap_free_bytes`), read from its `/metrics` on `http` (plain HTTP/1.1; `None` when
+/// unreachable or not exported, e.g. off glibc).
+pub async fn heap_bytes(http: SocketAddr) -> Option<(f64, f64)> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let get = async {
+        let mut s = tokio::net::TcpStream::connect(http).await.ok()?;
+        let req = format!("GET /metrics HTTP/1.1\r\nHost: {http}\r\nConnection: close\r\n\r\n");
+        s.write_all(req.as_bytes()).await.ok()?;
+        let mut buf = Vec::new();
+        s.read_to_end(&mut buf).await.ok()?;
+        Some(String::from_utf8_lossy(&buf).into_owned())
+    };
+    let text = tokio::time::timeout(Duration::from_secs(5), get)
+        .await
+        .ok()??;
+    use crate::serve::metrics::{sample, HEAP_FREE_BYTES, HEAP_IN_USE_BYTES};
+    Some((
+        sample(&text, HEAP_IN_USE_BYTES, "")?,
+        sample(&text, HEAP_FREE_BYTES, "")?,
+    ))
+}
+
+/// One sample of a soak: seconds since the load started, the server's RSS, and its heap in use
+/// and free (when its metrics were given and readable).
+#[derive(Clone, Copy, Debug)]
+pub struct SoakSample {
+    pub at: f64,
+    pub rss: u64,
+    pub heap: Option<(f64, f64)>,
+}
+
 /// What a soak run measured.
 #[derive(Clone, Debug)]
 pub struct SoakReport {
     pub load: LoadReport,
     /// (seconds since the load started, server RSS bytes), every sampling interval.
     pub samples: Vec<(f64, u64)>,
+    /// The heap figures beside RSS, every sampling interval (empty without a metrics address).
+    pub heap_samples: Vec<SoakSample>,
     /// RSS at the end of the warm-up (the baseline) and at the end of the run.
     pub warm_rss: u64,
     pub final_rss: u64,
@@ -264,13 +298,16 @@ impl SoakReport {
 }
 
 /// Drives a running server (process `pid`) with `cfg.robots` streams for `cfg.duration` and
-/// samples its RSS every `every`; the baseline is the sample at `warm_up` after the start.
+/// samples its RSS every `every` (and, given its HTTP address `metrics`, its live heap and the
+/// allocator's free bytes beside it, to tell heap growth from pages kept); the baseline is the
+/// sample at `warm_up` after the start.
 pub async fn soak(
     addr: SocketAddr,
     cfg: LoadConfig,
     pid: u32,
     warm_up: Duration,
     every: Duration,
+    metrics: Option<SocketAddr>,
 ) -> anyhow::Result<SoakReport> {
     anyhow::ensure!(
         rss_bytes(pid).is_some(),
@@ -283,20 +320,45 @@ pub async fn soak(
     let t0 = Instant::now();
     let load = tokio::spawn(drive(addr, cfg));
     let mut samples = Vec::new();
+    let mut heap_samples = Vec::new();
     let mut next = t0;
+    let mib = |b: f64| b / (1 << 20) as f64;
     while !load.is_finished() {
         if Instant::now() >= next {
             let rss = rss_bytes(pid).context("the server process is gone")?;
             let at = t0.elapsed().as_secs_f64();
-            println!("t={at:7.1}s rss={:.1} MiB", rss as f64 / (1 << 20) as f64);
+            let heap = match metrics {
+                Some(m) => heap_bytes(m).await,
+                None => None,
+            };
+            match heap {
+                Some((used, free)) => println!(
+                    "t={at:7.1}s rss={:.1} MiB heap_in_use={:.1} MiB heap_free={:.1} MiB",
+                    mib(rss as f64),
+                    mib(used),
+                    mib(free)
+                ),
+                None => println!("t={at:7.1}s rss={:.1} MiB", mib(rss as f64)),
+            }
             samples.push((at, rss));
+            if metrics.is_some() {
+                heap_samples.push(SoakSample { at, rss, heap });
+            }
             next += every;
         }
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     let load = load.await.context("load task")??;
     let final_rss = rss_bytes(pid).context("the server process is gone")?;
-    samples.push((t0.elapsed().as_secs_f64(), final_rss));
+    let at = t0.elapsed().as_secs_f64();
+    samples.push((at, final_rss));
+    if let Some(m) = metrics {
+        heap_samples.push(SoakSample {
+            at,
+            rss: final_rss,
+            heap: heap_bytes(m).await,
+        });
+    }
     let warm_rss = samples
         .iter()
         .find(|(at, _)| *at >= warm_up.as_secs_f64())
@@ -311,6 +373,7 @@ pub async fn soak(
     Ok(SoakReport {
         load,
         samples,
+        heap_samples,
         warm_rss,
         final_rss,
         max_rss,
@@ -444,6 +507,7 @@ mod tests {
             pid,
             Duration::from_millis(100),
             Duration::from_millis(200),
+            Some(h.http_addr),
         )
         .await
         .unwrap();
@@ -452,6 +516,14 @@ mod tests {
         assert!(r.samples.len() >= 2, "{:?}", r.samples);
         assert!(r.warm_rss > 0 && r.max_rss >= r.final_rss.min(r.max_rss));
         assert!(r.growth().is_finite());
+        // The server runs in this process: its heap figures sit beside this process's RSS.
+        assert_eq!(r.heap_samples.len(), r.samples.len());
+        if cfg!(all(target_os = "linux", target_env = "gnu")) {
+            for s in &r.heap_samples {
+                let (used, free) = s.heap.expect("heap figures from /metrics");
+                assert!(used > 0.0 && free >= 0.0, "{s:?}");
+            }
+        }
         assert!(
             soak(
                 h.grpc_addr,
@@ -464,7 +536,8 @@ mod tests {
                 },
                 u32::MAX,
                 Duration::ZERO,
-                Duration::from_millis(5)
+                Duration::from_millis(5),
+                None
             )
             .await
             .is_err(),
