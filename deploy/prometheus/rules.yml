@@ -96,14 +96,14 @@ groups:
         labels:
           severity: warning
         annotations:
-          summary: "{{ $labels.instance }}: resident memory grew {{ $value | humanize }}x in an hour"
+          summary: '{{ $labels.instance }}: resident memory grew {{ printf "%.2f" $value }}x in an hour'
       - alert: ImleVlaHeapGrowth
         expr: imle_vla:heap_in_use:growth_1h > 1.2
         for: 15m
         labels:
           severity: warning
         annotations:
-          summary: "{{ $labels.instance }}: live heap grew {{ $value | humanize }}x in an hour"
+          summary: '{{ $labels.instance }}: live heap grew {{ printf "%.2f" $value }}x in an hour'
       - alert: ImleVlaFileDescriptorsNearLimit
         expr: process_open_fds{job=~"imle-vla.*"} / process_max_fds{job=~"imle-vla.*"} > 0.8
         for: 5m

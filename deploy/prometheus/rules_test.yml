@@ -180,11 +180,11 @@ tests:
         values: '1000000000+5000000x180'
       - series: 'process_start_time_seconds{job="imle-vla",instance="b:8080"}'
         values: '3600x180'
-      # c: the live heap grows, and RSS with it.
+      # c: the live heap grows too (+23% an hour at 2 h), and RSS with it.
       - series: 'process_resident_memory_bytes{job="imle-vla",instance="c:8080"}'
         values: '1000000000+5000000x180'
       - series: 'imle_vla_heap_in_use_bytes{job="imle-vla",instance="c:8080"}'
-        values: '200000000+2000000x180'
+        values: '200000000+1000000x180'
       - series: 'process_start_time_seconds{job="imle-vla",instance="c:8080"}'
         values: '0x180'
     alert_rule_test:
@@ -196,16 +196,16 @@ tests:
         exp_alerts:
           - exp_labels: {severity: warning, job: imle-vla, instance: "a:8080"}
             exp_annotations:
-              summary: "a:8080: resident memory grew 1.231x in an hour"
+              summary: "a:8080: resident memory grew 1.23x in an hour"
           - exp_labels: {severity: warning, job: imle-vla, instance: "c:8080"}
             exp_annotations:
-              summary: "c:8080: resident memory grew 1.231x in an hour"
+              summary: "c:8080: resident memory grew 1.23x in an hour"
       - eval_time: 2h
         alertname: ImleVlaHeapGrowth
         exp_alerts:
           - exp_labels: {severity: warning, job: imle-vla, instance: "c:8080"}
             exp_annotations:
-              summary: "c:8080: live heap grew 1.375x in an hour"
+              summary: "c:8080: live heap grew 1.23x in an hour"
 
   - name: file descriptors near the limit, recording drops
     interval: 15s
