@@ -445,6 +445,8 @@ impl ServeArgs {
                     self.record_max_mb.or(file.record_max_mb).unwrap_or(1024),
                 )
             }),
+            // Measured by `serve` around the load itself.
+            load_time: None,
         };
         Ok(ResolvedServe {
             checkpoint: self.checkpoint.or(file.checkpoint),
@@ -498,6 +500,10 @@ pub struct SoakArgs {
     /// Seconds between RSS samples.
     #[arg(long, default_value_t = 10.0)]
     pub sample_s: f64,
+    /// The server's HTTP address: each sample also reads its live heap and the allocator's free
+    /// bytes from /metrics, beside RSS.
+    #[arg(long)]
+    pub metrics_addr: Option<std::net::SocketAddr>,
     #[arg(long, default_value = "cimle")]
     pub head: String,
     /// Most RSS growth after warm-up accepted, percent.
