@@ -36,6 +36,9 @@ fn library_siglip_matches_lerobot_and_ours_on_the_fixture() {
         let d_lerobot = max_abs(&lib_tokens, &golden[&format!("img_emb_{cam}")]);
         eprintln!("camera {cam}: ours vs library {d_towers:e}, library vs LeRobot {d_lerobot:e}");
         assert!(d_towers <= TOL, "camera {cam}: towers differ by {d_towers}");
-        assert!(d_lerobot <= TOL, "camera {cam}: library vs LeRobot {d_lerobot}");
+        assert!(
+            d_lerobot <= TOL,
+            "camera {cam}: library vs LeRobot {d_lerobot}"
+        );
     }
 }

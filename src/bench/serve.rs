@@ -12,6 +12,7 @@ use crate::serve::{BatcherConfig, PolicyModel};
 /// What `bench-serve` runs (its flags, less the model choice).
 #[derive(Clone, Debug)]
 pub struct SuiteOptions {
+    /// Heads to run, one suite each (`cimle`, `flow`).
     pub heads: Vec<String>,
     /// Robot counts to run.
     pub robots: Vec<usize>,
@@ -19,6 +20,7 @@ pub struct SuiteOptions {
     pub seconds: f64,
     /// Batch size with batching on (the comparison runs with 1).
     pub max_batch_size: usize,
+    /// How long a forming batch waits for more requests.
     pub max_queue_delay: Duration,
     /// Also run with batching off.
     pub compare: bool,

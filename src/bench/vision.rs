@@ -56,10 +56,7 @@ pub fn library_config(cfg: &SiglipConfig) -> siglip::VisionConfig {
 
 /// Both towers over one `VarBuilder` rooted where the checkpoint names start (`...paligemma...`
 /// lies under it at [`PALIGEMMA`]).
-pub fn build_both(
-    cfg: &Pi05Config,
-    vb: VarBuilder,
-) -> Result<(SiglipVision, siglip::VisionModel)> {
+pub fn build_both(cfg: &Pi05Config, vb: VarBuilder) -> Result<(SiglipVision, siglip::VisionModel)> {
     let pg = vb.pp(PALIGEMMA);
     let ours = SiglipVision::new(&cfg.vision, cfg.vlm.width, pg.clone())?;
     let library = siglip::VisionModel::new(
@@ -99,7 +96,11 @@ pub fn compare(
         last = Some((a, b));
     }
     let (a, b) = last.context("bench-vision needs at least one iteration")?;
-    let max_abs_diff = (&a - &b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    let max_abs_diff = (&a - &b)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f32>()?;
     let max_abs_output = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
     Ok(VisionComparison {
         batch,

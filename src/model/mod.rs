@@ -16,8 +16,8 @@ pub(crate) mod test_support;
 pub use attention::AttentionKernel;
 pub use config::{GemmaConfig, Pi05Config, SiglipConfig};
 pub use heads::{ActionHead, CimleHead, CimleOutput, FlowHead};
-pub use siglip::SiglipVision;
 pub use pi05::{
     ActionExpert, PackedPrefix, Pi05Backbone, PrefixInputs, PrefixOutput, SuffixContext,
     TimeConditioning,
 };
+pub use siglip::SiglipVision;

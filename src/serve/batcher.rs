@@ -27,6 +27,7 @@ use super::metrics::Metrics;
 use super::model::PolicyModel;
 use crate::engine::InferResult;
 
+/// How requests are batched and run.
 #[derive(Clone, Debug)]
 pub struct BatcherConfig {
     /// Most requests per backbone pass; 1 turns batching off.
@@ -53,6 +54,7 @@ impl Default for BatcherConfig {
 /// What a submitter gets back.
 #[derive(Debug)]
 pub struct Done {
+    /// The request's answer, or why it was not run.
     pub result: Result<InferResult, ServeError>,
     /// Time from submission to the start of the batch it ran in (or to being dropped).
     pub queue_wait: Duration,
@@ -114,6 +116,7 @@ impl<P> Shared<P> {
     }
 }
 
+/// The bounded queue and the dedicated model threads that batch and run prepared requests.
 pub struct Batcher<M: PolicyModel> {
     shared: Arc<Shared<M::Prepared>>,
     config: BatcherConfig,
@@ -122,6 +125,7 @@ pub struct Batcher<M: PolicyModel> {
 }
 
 impl<M: PolicyModel> Batcher<M> {
+    /// Starts `config.model_threads` model threads over `model`.
     pub fn start(
         model: Arc<M>,
         config: BatcherConfig,
@@ -165,6 +169,7 @@ impl<M: PolicyModel> Batcher<M> {
         })
     }
 
+    /// The configuration it runs with (a batch size of 0 taken as 1).
     pub fn config(&self) -> &BatcherConfig {
         &self.config
     }
@@ -231,6 +236,7 @@ impl<M: PolicyModel> Batcher<M> {
         id
     }
 
+    /// A session ended: forming batches stop waiting for it.
     pub fn session_closed(&self, id: SessionId) {
         self.shared.lock().sessions.remove(&id);
         // A waiting batch may now hold a request from every remaining session.
@@ -269,6 +275,7 @@ impl<M: PolicyModel> Batcher<M> {
 pub struct UnarySession<'a, M: PolicyModel>(&'a Batcher<M>, SessionId);
 
 impl<M: PolicyModel> UnarySession<'_, M> {
+    /// The session id this unary call counts as.
     pub fn id(&self) -> SessionId {
         self.1
     }

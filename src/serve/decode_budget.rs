@@ -39,6 +39,7 @@ pub struct DecodePermit {
 }
 
 impl DecodeBudget {
+    /// A budget of `max_pixels` decoded pixels in flight (at least one unit of 4096).
     pub fn new(max_pixels: u64) -> Self {
         let units = (max_pixels.div_ceil(UNIT)).clamp(1, Semaphore::MAX_PERMITS as u64) as u32;
         Self(Arc::new(Inner {

@@ -9,7 +9,9 @@ use crate::engine::{EngineError, ErrorCode, ValidationError, ValidationKind};
 /// A request failure with a gRPC status code; HTTP and websocket derive their codes from it.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct ServeError {
+    /// The gRPC status code (HTTP and websocket map it once, here).
     pub code: Code,
+    /// What went wrong, at most `MAX_MESSAGE_BYTES`; client strings in it are cut (`echo`).
     pub message: String,
 }
 
@@ -33,21 +35,26 @@ fn bounded(mut message: String) -> String {
 }
 
 impl ServeError {
+    /// An error with `code`; the message is cut to `MAX_MESSAGE_BYTES`.
     pub fn new(code: Code, message: impl Into<String>) -> Self {
         Self {
             code,
             message: bounded(message.into()),
         }
     }
+    /// INVALID_ARGUMENT: the request is malformed or out of range.
     pub fn invalid(message: impl Into<String>) -> Self {
         Self::new(Code::InvalidArgument, message)
     }
+    /// NOT_FOUND: the request names a head or camera the model does not have.
     pub fn not_found(message: impl Into<String>) -> Self {
         Self::new(Code::NotFound, message)
     }
+    /// INTERNAL: a server fault (never the client's input).
     pub fn internal(message: impl Into<String>) -> Self {
         Self::new(Code::Internal, message)
     }
+    /// UNAVAILABLE: loading, warming up, draining or shutting down; retry.
     pub fn unavailable(message: impl Into<String>) -> Self {
         Self::new(Code::Unavailable, message)
     }

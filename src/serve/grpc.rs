@@ -25,11 +25,13 @@ use super::record;
 /// order; a robot that pipelines a few requests gets them batched together.
 const PER_STREAM_IN_FLIGHT: usize = 4;
 
+/// The `imle_vla.v1.Policy` gRPC service: `Infer` (bidirectional stream), `InferOnce`, `GetMetadata`.
 pub struct GrpcPolicy<M: PolicyModel> {
     state: Arc<AppState<M>>,
 }
 
 impl<M: PolicyModel> GrpcPolicy<M> {
+    /// The service over the shared server state.
     pub fn new(state: Arc<AppState<M>>) -> Self {
         Self { state }
     }

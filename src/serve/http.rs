@@ -24,6 +24,8 @@ use super::pb;
 use super::pipeline::{self, AppState};
 use super::record;
 
+/// The HTTP routes: health, readiness, metadata, `/metrics` and `POST /v1/infer`, behind the
+/// API-key middleware when a key is set.
 pub fn router<M: PolicyModel>(state: Arc<AppState<M>>) -> Router {
     Router::new()
         .route("/healthz", get(healthz))
@@ -141,50 +143,77 @@ async fn metadata<M: PolicyModel>(State(state): State<Arc<AppState<M>>>) -> Resp
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JsonImage {
+    /// Rows of a raw image (with `width` and `data`).
     pub height: Option<u32>,
+    /// Columns of a raw image.
     pub width: Option<u32>,
+    /// Base64 of `height * width * 3` bytes, row-major RGB.
     pub data: Option<String>,
+    /// Base64 of a JPEG or PNG file (instead of the three raw fields).
     pub encoded: Option<String>,
 }
 
+/// `POST /v1/infer`'s body: the JSON twin of the protobuf `InferRequest`, same fields and rules.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JsonRequest {
+    /// Echoed in the response; the client's own correlation id.
     #[serde(default)]
     pub request_id: String,
+    /// Camera name -> view; names the model does not know are refused.
     #[serde(default)]
     pub images: HashMap<String, JsonImage>,
+    /// Robot state, unnormalised, in the robot preset's order.
     #[serde(default)]
     pub state: Vec<f32>,
+    /// The task instruction.
     #[serde(default)]
     pub prompt: String,
+    /// `cimle`, `flow`, or empty for the model's default head.
     #[serde(default)]
     pub head: String,
+    /// Integration steps for the flow head (absent: its configured steps).
     pub flow_steps: Option<u32>,
+    /// Seed of the initial noise (absent, with no `initial_noise`: drawn by the server).
     pub seed: Option<u64>,
+    /// Explicit noise, `horizon * action_dim` values with `|z| <= 10` (instead of `seed`).
     pub initial_noise: Option<Vec<f32>>,
+    /// Answer DEADLINE_EXCEEDED rather than run after this many milliseconds (0: none).
     #[serde(default)]
     pub deadline_ms: u32,
 }
 
+/// Where a request's time went, milliseconds.
 #[derive(Debug, Serialize)]
 pub struct JsonTimings {
+    /// Waiting in the batch queue.
     pub queue_ms: f64,
+    /// The shared backbone pass of its batch.
     pub backbone_ms: f64,
+    /// Its head's pass.
     pub head_ms: f64,
+    /// Receipt to response.
     pub total_ms: f64,
 }
 
+/// `POST /v1/infer`'s answer.
 #[derive(Debug, Serialize)]
 pub struct JsonResponse {
+    /// The request's `request_id`.
     pub request_id: String,
     /// `[horizon][action_dim]`.
     pub actions: Vec<Vec<f32>>,
+    /// Chunk length (rows of `actions`).
     pub horizon: usize,
+    /// Values per action.
     pub action_dim: usize,
+    /// The head that produced the chunk.
     pub head: String,
+    /// Requests in the backbone pass this one ran in.
     pub batch_size: usize,
+    /// The served model's id (metadata).
     pub model_id: String,
+    /// Where the time went.
     pub timings: JsonTimings,
 }
 

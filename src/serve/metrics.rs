@@ -24,37 +24,68 @@ use metrics_exporter_prometheus::{
 use super::process;
 use crate::engine::ModelMetadata;
 
+/// Counter: Requests finished, by model, head, transport and status code.
 pub const REQUESTS_TOTAL: &str = "imle_vla_requests_total";
+/// Histogram: Time from receipt to response, seconds.
 pub const REQUEST_DURATION: &str = "imle_vla_request_duration_seconds";
+/// Histogram: Time from admission to the batch queue to the start of the batch it ran in, by model and head, seconds.
 pub const QUEUE_DURATION: &str = "imle_vla_queue_duration_seconds";
+/// Histogram: Wall time of one shared backbone (prefix) pass, seconds.
 pub const BACKBONE_DURATION: &str = "imle_vla_backbone_duration_seconds";
+/// Histogram: Wall time of a head pass for one request, seconds.
 pub const HEAD_DURATION: &str = "imle_vla_head_duration_seconds";
+/// Histogram: Requests per backbone pass.
 pub const BATCH_SIZE: &str = "imle_vla_batch_size";
+/// Counter: Policy inferences (one action chunk each), by head.
 pub const FORWARD_PASSES_TOTAL: &str = "imle_vla_forward_passes_total";
+/// Gauge: Policy inferences per second over a 10 s window, by head.
 pub const INFERENCE_HZ: &str = "imle_vla_inference_hz";
+/// Counter: Actions (chunk steps) returned, by head.
 pub const ACTIONS_TOTAL: &str = "imle_vla_actions_total";
+/// Gauge: Actions per second over a 10 s window, by head.
 pub const ACTION_THROUGHPUT: &str = "imle_vla_action_throughput";
+/// Gauge: Requests waiting in the batch queue.
 pub const QUEUE_DEPTH: &str = "imle_vla_queue_depth";
+/// Gauge: Open gRPC Infer streams and websocket sessions.
 pub const OPEN_STREAMS: &str = "imle_vla_open_streams";
+/// Counter: Backbone passes run.
 pub const BATCHES_TOTAL: &str = "imle_vla_batches_total";
+/// Counter: Requests written to the recording (`--record`).
 pub const RECORD_FRAMES_TOTAL: &str = "imle_vla_record_frames_total";
+/// Counter: Answered requests not recorded, by reason (queue_full: the writer fell behind).
 pub const RECORD_DROPPED_TOTAL: &str = "imle_vla_record_dropped_total";
+/// Gauge: Bytes of data files the recording keeps on disk.
 pub const RECORD_BYTES: &str = "imle_vla_record_bytes";
+/// Counter: Oldest recording files removed to stay within --record-max-mb.
 pub const RECORD_FILES_REMOVED_TOTAL: &str = "imle_vla_record_files_removed_total";
+/// Counter: Requests whose deadline passed, by model, head and stage (preprocess, queue: answered DEADLINE_EXCEEDED; late: answered OK after it; transport: the call was ended at its gRPC deadline first).
 pub const DEADLINE_MISSES_TOTAL: &str = "imle_vla_deadline_misses_total";
+/// Gauge: Time to load the model from its checkpoint, seconds.
 pub const LOAD_DURATION: &str = "imle_vla_load_duration_seconds";
+/// Gauge: Time the warm-up took before the server reported ready, seconds.
 pub const WARMUP_DURATION: &str = "imle_vla_warmup_duration_seconds";
+/// Gauge: Always 1; the labels name the server build (version, cargo features, profile).
 pub const BUILD_INFO: &str = "imle_vla_build_info";
+/// Gauge: Always 1, one series per head served; the labels name the model, head, head version, device and dtype.
 pub const MODEL_INFO: &str = "imle_vla_model_info";
+/// Gauge: Bytes the allocator has handed out and not had back (glibc `mallinfo2`), read at scrape time.
 pub const HEAP_IN_USE_BYTES: &str = "imle_vla_heap_in_use_bytes";
+/// Gauge: Free bytes the allocator keeps in its arenas (address space, not resident pages), read at scrape time.
 pub const HEAP_FREE_BYTES: &str = "imle_vla_heap_free_bytes";
 // The standard process collector's names (rendered by `process`).
+/// User plus system CPU time of the process, seconds.
 pub const PROCESS_CPU_SECONDS_TOTAL: &str = "process_cpu_seconds_total";
+/// Resident set size, bytes.
 pub const PROCESS_RESIDENT_MEMORY_BYTES: &str = "process_resident_memory_bytes";
+/// Virtual memory size, bytes.
 pub const PROCESS_VIRTUAL_MEMORY_BYTES: &str = "process_virtual_memory_bytes";
+/// Open file descriptors.
 pub const PROCESS_OPEN_FDS: &str = "process_open_fds";
+/// The soft limit on open file descriptors.
 pub const PROCESS_MAX_FDS: &str = "process_max_fds";
+/// Start time of the process, seconds since the Unix epoch.
 pub const PROCESS_START_TIME_SECONDS: &str = "process_start_time_seconds";
+/// Threads of the process.
 pub const PROCESS_THREADS: &str = "process_threads";
 
 /// The `head` label of a request that failed before it named a head (its body did not decode).
@@ -110,8 +141,11 @@ const META: Metadata<'static> = Metadata::new("imle_vla::serve", Level::INFO, No
 /// Which transport a request came in on (a label value).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Transport {
+    /// The gRPC `Infer` stream or `InferOnce`.
     Grpc,
+    /// HTTP `POST /v1/infer`.
     Http,
+    /// The openpi websocket protocol.
     Websocket,
 }
 
@@ -185,6 +219,8 @@ impl Window {
 /// Requests between drains of the histogram buffers (see `Metrics::request_finished`).
 const UPKEEP_EVERY: u64 = 1024;
 
+/// The server's metrics: a Prometheus recorder of its own (not the process-global one, so tests
+/// and several servers in one process do not mix), the rate windows and the info series.
 pub struct Metrics {
     recorder: PrometheusRecorder,
     handle: PrometheusHandle,
@@ -200,6 +236,7 @@ impl Default for Metrics {
 }
 
 impl Metrics {
+    /// A recorder with every metric described and the histograms' buckets set.
     pub fn new() -> Self {
         let mut builder = PrometheusBuilder::new().set_enable_unit_suffix(false);
         for name in [
@@ -480,10 +517,12 @@ impl Metrics {
         self.gauge(ACTION_THROUGHPUT, label()).set(aps);
     }
 
+    /// Requests now waiting in the batch queue.
     pub fn set_queue_depth(&self, depth: usize) {
         self.gauge(QUEUE_DEPTH, vec![]).set(depth as f64);
     }
 
+    /// A gRPC stream or websocket session opened.
     pub fn stream_opened(&self, transport: Transport) {
         self.gauge(
             OPEN_STREAMS,
@@ -491,6 +530,7 @@ impl Metrics {
         )
         .increment(1.0);
     }
+    /// A gRPC stream or websocket session closed.
     pub fn stream_closed(&self, transport: Transport) {
         self.gauge(
             OPEN_STREAMS,
@@ -516,6 +556,7 @@ impl Metrics {
         self.record_dropped_n(reason, 1);
     }
 
+    /// `n` answered requests the recording did not keep, for `reason`.
     pub fn record_dropped_n(&self, reason: &'static str, n: u64) {
         self.counter(RECORD_DROPPED_TOTAL, vec![Label::new("reason", reason)])
             .increment(n);
@@ -527,6 +568,7 @@ impl Metrics {
         self.gauge(RECORD_BYTES, vec![]).set(bytes as f64);
     }
 
+    /// The recording removed its oldest data file to stay within its disk budget.
     pub fn record_file_removed(&self) {
         self.counter(RECORD_FILES_REMOVED_TOTAL, vec![])
             .increment(1);

@@ -7,10 +7,13 @@ use crate::engine::{
     ValidationError,
 };
 
+/// What the server needs of a model: metadata, per-request preparation off the model thread, and
+/// batched inference on it. The engine implements it; tests use a stand-in (`testing`).
 pub trait PolicyModel: Send + Sync + 'static {
     /// A validated, preprocessed request, ready for `infer_batch`.
     type Prepared: Send + 'static;
 
+    /// What the model serves (heads, cameras, shapes), for validation and the metadata call.
     fn metadata(&self) -> &ModelMetadata;
 
     /// Validate and preprocess one request (CPU only; runs on a blocking pool thread). The

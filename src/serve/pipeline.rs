@@ -21,10 +21,15 @@ use crate::engine::{validation, InferResult};
 
 /// Everything the transports share.
 pub struct AppState<M: PolicyModel> {
+    /// The model every request runs on.
     pub model: Arc<M>,
+    /// The queue and the model threads.
     pub batcher: Batcher<M>,
+    /// The server's metrics.
     pub metrics: Arc<Metrics>,
+    /// Wire limits (message bytes, image sides, deadlines).
     pub limits: Limits,
+    /// The API key check shared by the transports.
     pub auth: Auth,
     /// Pixels of encoded images being decoded, over all requests.
     pub decode: DecodeBudget,
@@ -39,6 +44,7 @@ pub struct AppState<M: PolicyModel> {
 }
 
 impl<M: PolicyModel> AppState<M> {
+    /// State for `model` behind `batcher`; not ready until `set_warm`.
     pub fn new(
         model: Arc<M>,
         batcher: Batcher<M>,
@@ -62,6 +68,7 @@ impl<M: PolicyModel> AppState<M> {
         }
     }
 
+    /// Records answered requests into `recorder` (`--record`), if given.
     pub fn with_recorder(mut self, recorder: Option<Recorder>) -> Self {
         self.recorder = recorder;
         self
@@ -89,15 +96,18 @@ impl<M: PolicyModel> AppState<M> {
         self.batcher.session_opened()
     }
 
+    /// A stream or websocket session ended: the batcher stops waiting for it.
     pub fn session_closed(&self, transport: Transport, id: SessionId) {
         self.metrics.stream_closed(transport);
         self.batcher.session_closed(id);
     }
 
+    /// Largest request message accepted, bytes.
     pub fn max_message_bytes(&self) -> usize {
         self.limits.max_message_bytes
     }
 
+    /// The model's metadata as the wire's `Metadata` message.
     pub fn metadata_pb(&self) -> pb::Metadata {
         let m = self.model.metadata();
         pb::Metadata {
@@ -136,22 +146,31 @@ impl<M: PolicyModel> AppState<M> {
 /// Server-side times of one request, seconds.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Timings {
+    /// Waiting in the batch queue.
     pub queue_s: f64,
+    /// The shared backbone pass of its batch.
     pub backbone_s: f64,
+    /// Its head's pass.
     pub head_s: f64,
+    /// Receipt to answer.
     pub total_s: f64,
 }
 
 /// The outcome of one request, ready for any transport to encode.
 #[derive(Debug)]
 pub struct Answer {
+    /// The request's `request_id`, echoed.
     pub request_id: String,
+    /// The head label: the head it ran on, or what it asked for when it failed first.
     pub head: String,
+    /// The actions, or the error to encode.
     pub result: Result<InferResult, ServeError>,
+    /// Where its time went, seconds.
     pub timings: Timings,
 }
 
 impl Answer {
+    /// The protobuf response (actions or status) of this answer.
     pub fn to_pb(&self, model_id: &str) -> pb::InferResponse {
         let t = &self.timings;
         let timings = Some(pb::Timings {

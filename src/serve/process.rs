@@ -16,14 +16,23 @@ use super::metrics;
 /// One sample of the process's figures (absent ones could not be read).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct ProcessSample {
+    /// User plus system CPU time, seconds.
     pub cpu_seconds: Option<f64>,
+    /// Resident set size, bytes.
     pub resident_bytes: Option<f64>,
+    /// Virtual memory size, bytes.
     pub virtual_bytes: Option<f64>,
+    /// Open file descriptors.
     pub open_fds: Option<f64>,
+    /// Soft limit on open file descriptors.
     pub max_fds: Option<f64>,
+    /// Start time, seconds since the Unix epoch.
     pub start_time_seconds: Option<f64>,
+    /// Threads of the process.
     pub threads: Option<f64>,
+    /// Bytes allocated and not freed (glibc `mallinfo2`: `uordblks + hblkhd`).
     pub heap_in_use_bytes: Option<f64>,
+    /// Free bytes the allocator keeps (`fordblks`).
     pub heap_free_bytes: Option<f64>,
 }
 
@@ -32,10 +41,13 @@ pub struct ProcessSample {
 pub struct Stat {
     /// User plus system time, clock ticks.
     pub cpu_ticks: u64,
+    /// Number of threads (field 20).
     pub threads: u64,
     /// Start time after boot, clock ticks.
     pub start_ticks: u64,
+    /// Virtual memory size, bytes (field 23).
     pub vsize_bytes: u64,
+    /// Resident set size, pages (field 24).
     pub rss_pages: u64,
 }
 

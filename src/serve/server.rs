@@ -25,19 +25,28 @@ use super::{AppState, BatcherConfig, Limits, PolicyModel};
 /// A certificate chain and private key, PEM files.
 #[derive(Clone, Debug)]
 pub struct TlsFiles {
+    /// The certificate chain, leaf first.
     pub cert: PathBuf,
+    /// The private key of the leaf certificate.
     pub key: PathBuf,
 }
 
+/// How `serve` listens and what it accepts (the flags of `imle-vla serve`, less the model).
 #[derive(Clone, Debug)]
 pub struct ServeConfig {
+    /// Address all three ports bind on.
     pub host: IpAddr,
     /// Port 0 binds an ephemeral port; `ServerHandle` reports the bound addresses.
     pub grpc_port: u16,
+    /// HTTP port (health, readiness, metrics, JSON inference); 0: ephemeral.
     pub http_port: u16,
+    /// openpi websocket port; 0: ephemeral.
     pub ws_port: u16,
+    /// Batch size, queue delay and capacity, model threads.
     pub batcher: BatcherConfig,
+    /// Wire limits.
     pub limits: Limits,
+    /// The key clients must send in `authorization` (`Bearer <key>`, `Api-Key <key>` or bare); `None`: no auth.
     pub api_key: Option<String>,
     /// Require the API key on health, readiness and metrics too.
     pub protect_health: bool,
@@ -101,12 +110,14 @@ impl ServeConfig {
 #[derive(Clone)]
 pub struct Sessions(Arc<watch::Sender<usize>>);
 
+/// One open websocket session; counted until dropped.
 pub struct SessionGuard(Arc<watch::Sender<usize>>);
 
 impl Sessions {
     fn new() -> Self {
         Self(Arc::new(watch::channel(0).0))
     }
+    /// Counts one more session until the guard drops.
     pub fn enter(&self) -> SessionGuard {
         self.0.send_modify(|n| *n += 1);
         SessionGuard(self.0.clone())
@@ -129,8 +140,11 @@ impl Drop for SessionGuard {
 
 /// A running server.
 pub struct ServerHandle<M: PolicyModel> {
+    /// The bound gRPC address.
     pub grpc_addr: SocketAddr,
+    /// The bound HTTP address.
     pub http_addr: SocketAddr,
+    /// The bound websocket address.
     pub ws_addr: SocketAddr,
     state: Arc<AppState<M>>,
     trigger: watch::Sender<bool>,
@@ -138,6 +152,7 @@ pub struct ServerHandle<M: PolicyModel> {
 }
 
 impl<M: PolicyModel> ServerHandle<M> {
+    /// The state the transports share (model, batcher, metrics).
     pub fn state(&self) -> &Arc<AppState<M>> {
         &self.state
     }
@@ -152,6 +167,7 @@ impl<M: PolicyModel> ServerHandle<M> {
         self.supervisor.await.context("server supervisor")?
     }
 
+    /// Drains and stops: `begin_shutdown`, then `wait`.
     pub async fn shutdown(self) -> anyhow::Result<()> {
         self.begin_shutdown();
         self.wait().await

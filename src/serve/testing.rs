@@ -91,6 +91,7 @@ pub struct FakeModel {
     meta: ModelMetadata,
     /// Simulated time per batch plus per row.
     pub batch_cost: Duration,
+    /// Simulated time per row of a batch.
     pub row_cost: Duration,
     batches: Mutex<Vec<usize>>,
     warm_gate: Mutex<bool>,
@@ -99,6 +100,7 @@ pub struct FakeModel {
 }
 
 impl FakeModel {
+    /// A stand-in with the test metadata, no simulated cost, warm-up not held.
     pub fn new() -> Self {
         Self {
             meta: test_metadata(),
@@ -124,6 +126,7 @@ impl FakeModel {
         self
     }
 
+    /// Lets a held `warmup()` finish.
     pub fn release_warmup(&self) {
         *self.warm_gate.lock().unwrap() = false;
         self.warm_cv.notify_all();

@@ -53,6 +53,8 @@ pub struct RecordConfig {
 }
 
 impl RecordConfig {
+    /// Recording into `dir`, keeping at most `max_mb` MiB of data files; queue and flush interval at
+    /// their defaults (1024 entries, 10 s).
     pub fn new(dir: PathBuf, max_mb: u64) -> Self {
         Self {
             dir,
@@ -75,6 +77,7 @@ pub enum SessionKey {
 }
 
 impl SessionKey {
+    /// A fresh episode of its own (process-unique).
     pub fn single() -> Self {
         static NEXT: AtomicU64 = AtomicU64::new(0);
         Self::Single(NEXT.fetch_add(1, Ordering::Relaxed))
@@ -104,12 +107,17 @@ pub fn client_id(value: Option<&[u8]>) -> Option<String> {
 pub struct Entry {
     /// The request as received, with the seed the server chose when it named no noise.
     pub request: pb::InferRequest,
+    /// The answer it got (actions, head, batch).
     pub result: InferResult,
+    /// The robot session it belongs to (one episode per session).
     pub session: SessionKey,
+    /// The transport it came in on.
     pub transport: Transport,
     /// Wall-clock time of receipt, milliseconds since the Unix epoch.
     pub received_unix_ms: i64,
+    /// Server-side times of the request.
     pub timings: super::pipeline::Timings,
+    /// The served model's id.
     pub model_id: String,
 }
 
