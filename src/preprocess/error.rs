@@ -5,9 +5,13 @@ use std::fmt;
 
 /// A bad input or unusable asset, described for the person who sent or shipped it.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct PreprocessError(pub String);
+pub struct PreprocessError(
+    /// The whole message, shown to the user as is.
+    pub String,
+);
 
 impl PreprocessError {
+    /// An error with this message (which names the input at fault).
     pub fn new(message: impl Into<String>) -> Self {
         Self(message.into())
     }

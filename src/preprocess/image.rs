@@ -20,8 +20,11 @@ pub const MAX_IMAGE_SIDE: u32 = 4096;
 pub enum ImageData {
     /// Row-major uint8 RGB, `height x width x 3`.
     Raw {
+        /// Rows, 1..=[`MAX_IMAGE_SIDE`].
         height: u32,
+        /// Columns, 1..=[`MAX_IMAGE_SIDE`].
         width: u32,
+        /// Exactly `height * width * 3` bytes.
         data: Vec<u8>,
     },
     /// JPEG or PNG file bytes.

@@ -25,24 +25,40 @@ use super::error::PreprocessError;
 /// One feature's statistics. openpi always has mean and std and may lack the quantiles.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Stats {
+    /// Per-dimension mean; pi0.5's quantile transforms do not use it.
     pub mean: Option<Vec<f32>>,
+    /// Per-dimension standard deviation; pi0.5's quantile transforms do not use it.
     pub std: Option<Vec<f32>>,
+    /// Per-dimension 1st percentile, the value normalised to -1.
     pub q01: Option<Vec<f32>>,
+    /// Per-dimension 99th percentile, the value normalised to +1; as long as `q01`.
     pub q99: Option<Vec<f32>>,
 }
 
 /// The statistics a pi0.5 policy needs. `state: None` means the state is not normalised.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct NormStats {
+    /// Statistics of the proprioceptive state (`observation.state`), if it is normalised.
     pub state: Option<Stats>,
+    /// Statistics of the actions, used to unnormalise the model's output.
     pub actions: Stats,
 }
 
 /// Where loaded stats came from.
 #[derive(Clone, Debug, PartialEq)]
 pub enum StatsSource {
-    Openpi { path: PathBuf },
-    LeRobot { path: PathBuf, eps: f32 },
+    /// An openpi `norm_stats.json`.
+    Openpi {
+        /// The JSON file read.
+        path: PathBuf,
+    },
+    /// LeRobot's normaliser state, found through `policy_preprocessor.json`.
+    LeRobot {
+        /// The safetensors file the stats were read from.
+        path: PathBuf,
+        /// The normaliser's `eps`, used where `q99 == q01` (LeRobot's default 1e-8).
+        eps: f32,
+    },
 }
 
 impl StatsSource {
@@ -98,6 +114,7 @@ fn quantiles<'a>(stats: &'a Stats, what: &str) -> Result<(&'a [f32], &'a [f32]),
 /// all go through.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Normalizer {
+    /// The range rule: openpi's `+ 1e-6` or LeRobot's eps where the range is zero.
     pub eps: QuantileEps,
 }
 
@@ -109,6 +126,7 @@ impl Default for Normalizer {
 }
 
 impl Normalizer {
+    /// A normaliser under range rule `eps`.
     pub fn new(eps: QuantileEps) -> Self {
         Self { eps }
     }

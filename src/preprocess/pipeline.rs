@@ -21,6 +21,7 @@ pub struct PromptLayout {
     pub state_in_prompt: bool,
     /// Zero-pad the normalised state to this length before discretising (LeRobot).
     pub state_pad_to: Option<usize>,
+    /// Whose prompt text to follow where openpi and LeRobot differ (prompts without state).
     pub format: PromptFormat,
 }
 
@@ -29,8 +30,9 @@ pub struct PromptLayout {
 pub struct ModelShape {
     /// Square input side of the vision tower.
     pub image_size: u32,
-    /// Action chunk length H and padded action width D.
+    /// Action chunk length H (rows per chunk).
     pub horizon: usize,
+    /// Padded action width D (values per row; robot actions fill the first dims).
     pub action_dim: usize,
 }
 
@@ -44,6 +46,9 @@ pub struct Preprocessor {
 }
 
 impl Preprocessor {
+    /// Preprocessing with these sizes, prompt layout and tokenizer; without `stats` the state
+    /// cannot go into the prompt and actions stay in the model's normalised space. `eps` is the
+    /// quantile range rule of whoever wrote the stats.
     pub fn new(
         shape: ModelShape,
         layout: PromptLayout,
@@ -60,18 +65,23 @@ impl Preprocessor {
         }
     }
 
+    /// The model's input and output sizes.
     pub fn shape(&self) -> ModelShape {
         self.shape
     }
+    /// The checkpoint's prompt layout.
     pub fn layout(&self) -> PromptLayout {
         self.layout
     }
+    /// The prompt tokenizer.
     pub fn tokenizer(&self) -> &PromptTokenizer {
         &self.tokenizer
     }
+    /// The normalisation statistics; `None` when the checkpoint has none.
     pub fn stats(&self) -> Option<&NormStats> {
         self.stats.as_ref()
     }
+    /// The quantile range rule applied with [`Self::stats`].
     pub fn quantile_eps(&self) -> QuantileEps {
         self.eps
     }

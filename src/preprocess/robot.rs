@@ -11,6 +11,7 @@ use super::error::PreprocessError;
 /// The model's camera slots, in prefix order.
 pub const MODEL_SLOTS: [&str; 3] = ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"];
 
+/// How one kind of robot's observations map onto the model's inputs and its actions back.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RobotPreset {
     /// "droid", "libero", "generic" or "point2d".

@@ -44,12 +44,16 @@ pub mod proto {
     /// `ModelProto`: the whole `.model` file.
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct ModelProto {
+        /// The vocabulary, in id order.
         #[prost(message, repeated, tag = "1")]
         pub pieces: Vec<SentencePiece>,
+        /// Training settings; `None` reads as all defaults (a Unigram model).
         #[prost(message, optional, tag = "2")]
         pub trainer_spec: Option<TrainerSpec>,
+        /// The normaliser applied before encoding; `None` reads as all defaults.
         #[prost(message, optional, tag = "3")]
         pub normalizer_spec: Option<NormalizerSpec>,
+        /// The denormaliser for decoding; parsed but not applied (decoding is for logs).
         #[prost(message, optional, tag = "5")]
         pub denormalizer_spec: Option<NormalizerSpec>,
     }
@@ -57,11 +61,14 @@ pub mod proto {
     /// `ModelProto.SentencePiece`: one vocabulary entry; its index is its id.
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct SentencePiece {
+        /// The piece's text, `▁` (U+2581) standing for a space; must be non-empty.
         #[prost(string, optional, tag = "1")]
         pub piece: Option<String>,
+        /// BPE: merge priority (higher joins first); Unigram: log probability.
         #[prost(float, optional, tag = "2")]
         pub score: Option<f32>,
         #[prost(enumeration = "PieceType", optional, tag = "3", default = "Normal")]
+        /// A [`PieceType`] as its proto number; `None` means [`PieceType::Normal`].
         pub r#type: Option<i32>,
     }
 
@@ -69,11 +76,17 @@ pub mod proto {
     #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, prost::Enumeration)]
     #[repr(i32)]
     pub enum PieceType {
+        /// An ordinary vocabulary piece that segmentation can produce.
         Normal = 1,
+        /// The one piece that stands for text outside the vocabulary (`<unk>`).
         Unknown = 2,
+        /// A special such as BOS, EOS or padding: never produced from text.
         Control = 3,
+        /// A piece kept whole wherever it occurs in the text, exempt from normalisation.
         UserDefined = 4,
+        /// A piece never output: BPE joins through it and splits it back, Unigram skips it.
         Unused = 5,
+        /// One of the 256 `<0xXX>` byte-fallback pieces.
         Byte = 6,
     }
 
@@ -81,9 +94,13 @@ pub mod proto {
     #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, prost::Enumeration)]
     #[repr(i32)]
     pub enum ModelType {
+        /// Unigram language model (Viterbi segmentation).
         Unigram = 1,
+        /// Byte-pair encoding by piece score.
         Bpe = 2,
+        /// Whitespace-separated words (rejected at load).
         Word = 3,
+        /// One piece per character (rejected at load).
         Char = 4,
     }
 
@@ -91,50 +108,70 @@ pub mod proto {
     /// fallback, whitespace-as-suffix and the special pieces' names.
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct TrainerSpec {
+        /// A [`ModelType`] as its proto number; `None` means Unigram.
         #[prost(enumeration = "ModelType", optional, tag = "3", default = "Unigram")]
         pub model_type: Option<i32>,
         #[prost(int32, optional, tag = "4", default = "8000")]
+        /// The vocabulary size asked of the trainer (not read: the piece count is the size).
         pub vocab_size: Option<i32>,
         #[prost(bool, optional, tag = "24", default = "false")]
+        /// Whether `▁` ends pieces instead of starting them (the dummy prefix becomes a suffix).
         pub treat_whitespace_as_suffix: Option<bool>,
         #[prost(bool, optional, tag = "26", default = "false")]
+        /// Trainer setting allowing pieces made only of whitespace (not read when encoding).
         pub allow_whitespace_only_pieces: Option<bool>,
         #[prost(bool, optional, tag = "25", default = "false")]
+        /// Trainer setting splitting numbers into single digits (not read when encoding).
         pub split_digits: Option<bool>,
         #[prost(bool, optional, tag = "35", default = "false")]
+        /// Whether unknown characters are encoded as their UTF-8 bytes' `<0xXX>` pieces.
         pub byte_fallback: Option<bool>,
         #[prost(int32, optional, tag = "40", default = "0")]
+        /// The trainer's id for `<unk>` (not read: the UNKNOWN piece is found by type).
         pub unk_id: Option<i32>,
         #[prost(int32, optional, tag = "41", default = "1")]
+        /// The trainer's id for BOS (not read: BOS is found by [`Self::bos_piece`]).
         pub bos_id: Option<i32>,
         #[prost(int32, optional, tag = "42", default = "2")]
+        /// The trainer's id for EOS (not read: EOS is found by [`Self::eos_piece`]).
         pub eos_id: Option<i32>,
         #[prost(int32, optional, tag = "43", default = "-1")]
+        /// The trainer's id for padding, -1 for none (not read: found by [`Self::pad_piece`]).
         pub pad_id: Option<i32>,
         #[prost(string, optional, tag = "44")]
+        /// What decoding writes for an unknown piece; `None` means ` ⁇ `.
         pub unk_surface: Option<String>,
         #[prost(string, optional, tag = "45")]
+        /// The unknown piece's text (not read: the UNKNOWN piece is found by type).
         pub unk_piece: Option<String>,
         #[prost(string, optional, tag = "46")]
+        /// The BOS piece's text; `None` or empty means `<s>`.
         pub bos_piece: Option<String>,
         #[prost(string, optional, tag = "47")]
+        /// The EOS piece's text; `None` or empty means `</s>`.
         pub eos_piece: Option<String>,
         #[prost(string, optional, tag = "48")]
+        /// The padding piece's text; `None` or empty means `<pad>`.
         pub pad_piece: Option<String>,
     }
 
     /// `NormalizerSpec`: how text is rewritten before segmentation.
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct NormalizerSpec {
+        /// The normaliser's name (`identity`, `nmt_nfkc`, ...), for information only.
         #[prost(string, optional, tag = "1")]
         pub name: Option<String>,
         #[prost(bytes = "vec", optional, tag = "2")]
+        /// The normalisation rules as a compiled double-array trie; empty or `None`: no rewriting.
         pub precompiled_charsmap: Option<Vec<u8>>,
         #[prost(bool, optional, tag = "3", default = "true")]
+        /// Whether a space is put before the text (after it with whitespace as suffix).
         pub add_dummy_prefix: Option<bool>,
         #[prost(bool, optional, tag = "4", default = "true")]
+        /// Whether leading, trailing and repeated spaces are removed.
         pub remove_extra_whitespaces: Option<bool>,
         #[prost(bool, optional, tag = "5", default = "true")]
+        /// Whether spaces are written as `▁` (U+2581) before segmentation.
         pub escape_whitespaces: Option<bool>,
     }
 }
@@ -151,7 +188,9 @@ const UNK_PENALTY: f32 = 10.0;
 /// Which segmentation algorithm the model uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Algorithm {
+    /// Byte-pair encoding: repeatedly join the adjacent pair with the best-scoring piece.
     Bpe,
+    /// Unigram: the segmentation with the highest total score (Viterbi).
     Unigram,
 }
 
@@ -374,6 +413,7 @@ impl SentencePiece {
         (self.pieces[id as usize].kind == PieceType::Control).then_some(id)
     }
 
+    /// The segmentation algorithm the model file names.
     pub fn algorithm(&self) -> Algorithm {
         match self.segmenter {
             Segmenter::Bpe => Algorithm::Bpe,
@@ -391,14 +431,17 @@ impl SentencePiece {
         self.bos_id
     }
 
+    /// The EOS id if the model has a CONTROL piece of that name (PaliGemma: `<eos>`, 1).
     pub fn eos_id(&self) -> Option<u32> {
         self.eos_id
     }
 
+    /// The padding id if the model has a CONTROL piece of that name (PaliGemma: `<pad>`, 0).
     pub fn pad_id(&self) -> Option<u32> {
         self.pad_id
     }
 
+    /// The id of the UNKNOWN piece (every model has exactly one; PaliGemma: `<unk>`, 3).
     pub fn unk_id(&self) -> u32 {
         self.unk_id
     }

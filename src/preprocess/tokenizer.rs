@@ -191,14 +191,17 @@ impl PromptTokenizer {
         self.cache.lock().unwrap_or_else(|e| e.into_inner())
     }
 
+    /// The id put before every prompt.
     pub fn bos_id(&self) -> u32 {
         self.bos_id
     }
 
+    /// The token budget of a prompt, BOS included.
     pub fn max_len(&self) -> usize {
         self.max_len
     }
 
+    /// Number of ids the tokenizer can produce (added tokens included).
     pub fn vocab_size(&self) -> usize {
         match &self.backend {
             Backend::Hf(t) => t.get_vocab_size(true),
@@ -283,10 +286,13 @@ impl PromptTokenizer {
     }
 }
 
-/// Special ids of the demo tokenizer, the same as PaliGemma's.
+/// The demo tokenizer's `<pad>` id, the same as PaliGemma's.
 pub const DEMO_PAD_ID: u32 = 0;
+/// The demo tokenizer's `<eos>` id, the same as PaliGemma's.
 pub const DEMO_EOS_ID: u32 = 1;
+/// The demo tokenizer's `<bos>` id, the same as PaliGemma's.
 pub const DEMO_BOS_ID: u32 = 2;
+/// The demo tokenizer's `<unk>` id, the same as PaliGemma's.
 pub const DEMO_UNK_ID: u32 = 3;
 
 /// Common words of robot tasks, given whole-word pieces so demo prompts stay short.
