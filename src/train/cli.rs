@@ -12,6 +12,7 @@ use super::trainer::{Objective, TrainConfig};
 use crate::engine::CheckpointConfig;
 use crate::model::CimleOutput;
 
+/// The flags of `imle-vla train`.
 #[derive(Args, Debug)]
 pub struct TrainArgs {
     /// Checkpoint directory (config.json, weights, tokenizer, norm stats): the backbone and the
@@ -25,6 +26,7 @@ pub struct TrainArgs {
     /// model.safetensors with --train-backbone.
     #[arg(long)]
     pub out: PathBuf,
+    /// What to train: `cimle` (the head on a frozen backbone) or `flow` (pi0.5's flow matching).
     #[arg(long, value_enum, default_value = "cimle")]
     pub objective: Objective,
     /// The IMLE-VLA authors' recipe: lr, weight decay, EMA, m and batch as they trained
@@ -56,6 +58,7 @@ pub struct TrainArgs {
     /// Peak learning rate (warm-up, then cosine to a tenth) [default: 1e-4].
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Steps of linear learning-rate warm-up.
     #[arg(long, default_value_t = 100)]
     pub warmup: u64,
     /// AdamW's decoupled weight decay [default: 1e-6].
@@ -75,11 +78,13 @@ pub struct TrainArgs {
     /// IMLE-VLA authors' convention) or `residual` (`z - v(z, 1)`). Recorded in head.safetensors.
     #[arg(long, value_enum, default_value = "direct")]
     pub output: OutputArg,
+    /// Seed of the batch and noise draws (the same seed and flags repeat a run).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save every N steps (0: only at the end).
     #[arg(long, default_value_t = 500)]
     pub save_every: u64,
+    /// Append a line to OUT/log.jsonl every N steps and at the last (0: never).
     #[arg(long, default_value_t = 10)]
     pub log_every: u64,
     /// Continue from OUT/state when it exists.
@@ -88,6 +93,7 @@ pub struct TrainArgs {
     /// Map dataset camera keys to model slots, `key=slot` (repeatable).
     #[arg(long = "camera", value_parser = parse_pair)]
     pub cameras: Vec<(String, String)>,
+    /// Hide the progress bar.
     #[arg(long)]
     pub no_progress: bool,
     /// Where to train: `cuda` (the first GPU; needs a binary built with the `cuda` feature) or
@@ -96,15 +102,21 @@ pub struct TrainArgs {
     pub device: DeviceArg,
 }
 
+/// The value of `--device`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum DeviceArg {
+    /// The CPU.
     Cpu,
+    /// The first CUDA GPU.
     Cuda,
 }
 
+/// The value of `--output`, read as a [`CimleOutput`].
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 pub enum OutputArg {
+    /// The action is `z - v(z, 1)`.
     Residual,
+    /// The action is the expert's output at t = 1.
     Direct,
 }
 
@@ -114,6 +126,8 @@ fn parse_pair(s: &str) -> Result<(String, String), String> {
         .ok_or_else(|| format!("expected key=slot, got `{s}`"))
 }
 
+/// Run `imle-vla train`: load the checkpoint and dataset, train, and write OUT. Errors on flags
+/// that do not fit together (a recipe for another horizon, `--train-backbone` with cimle).
 pub fn train(a: TrainArgs) -> Result<()> {
     if a.train_backbone && a.objective == Objective::Cimle {
         bail!("--train-backbone applies to --objective flow; the cIMLE head trains on a frozen backbone");
@@ -185,6 +199,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// The subcommands of `imle-vla mini-task`.
 #[derive(Subcommand, Debug)]
 pub enum MiniTaskCommand {
     /// Write the miniature task's demonstrations as a LeRobot v3 dataset.
@@ -237,12 +252,15 @@ pub enum MiniTaskCommand {
     },
 }
 
+/// The arguments of `imle-vla mini-task`.
 #[derive(Args, Debug)]
 pub struct MiniTaskArgs {
+    /// Which step of the miniature experiment to run.
     #[command(subcommand)]
     pub command: MiniTaskCommand,
 }
 
+/// Run one `imle-vla mini-task` subcommand.
 pub fn mini_task(a: MiniTaskArgs) -> Result<()> {
     match a.command {
         MiniTaskCommand::MakeDataset {

@@ -36,18 +36,26 @@ type FrameRow = (
 /// One episode's frames, in frame order.
 #[derive(Clone, Debug, Default)]
 pub struct Episode {
+    /// The dataset's `episode_index`.
     pub index: i64,
+    /// The task text (from `meta/tasks.parquet`; the episode's first frame decides).
     pub task: String,
     /// Per frame: images by dataset key.
     pub images: Vec<BTreeMap<String, RgbImage>>,
+    /// Per frame: `observation.state`.
     pub states: Vec<Vec<f32>>,
+    /// Per frame: `action` (one robot action, not a chunk).
     pub actions: Vec<Vec<f32>>,
 }
 
+/// A whole LeRobot v3 dataset, read into memory by [`Dataset::open`].
 #[derive(Clone, Debug)]
 pub struct Dataset {
+    /// `meta/info.json` as read (features, paths, version).
     pub info: Value,
+    /// Frames per second from `info.json` (10 when it names none).
     pub fps: f64,
+    /// Every episode, by ascending episode index.
     pub episodes: Vec<Episode>,
 }
 

@@ -10,11 +10,16 @@ use std::collections::HashMap;
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, Var};
 
+/// AdamW's hyperparameters; the defaults are PyTorch's except a weight decay of 1e-6.
 #[derive(Clone, Debug)]
 pub struct AdamWConfig {
+    /// Decay of the first moment (mean of gradients).
     pub beta1: f64,
+    /// Decay of the second moment (mean of squared gradients).
     pub beta2: f64,
+    /// Added to the root of the second moment, against division by zero.
     pub eps: f64,
+    /// Decoupled weight decay: each step scales weights by `1 - lr * weight_decay`.
     pub weight_decay: f64,
 }
 
@@ -40,6 +45,7 @@ pub struct AdamW {
 }
 
 impl AdamW {
+    /// An optimiser over `vars` (name, variable) with zero moments.
     pub fn new(vars: Vec<(String, Var)>, cfg: AdamWConfig) -> Result<Self> {
         let m = vars
             .iter()
@@ -55,6 +61,7 @@ impl AdamW {
         })
     }
 
+    /// The variables it updates, in the order given to [`AdamW::new`].
     pub fn vars(&self) -> &[(String, Var)] {
         &self.vars
     }
@@ -150,11 +157,14 @@ pub fn clip_scale(norm: f64, max_norm: f64) -> f64 {
 
 /// `ema <- decay * ema + (1 - decay) * w` per variable.
 pub struct Ema {
+    /// The weight kept of the average each update, in [0, 1] (e.g. 0.999).
     pub decay: f64,
+    /// The averages, one per variable in the order of the vars given to [`Ema::new`].
     pub shadow: Vec<Tensor>,
 }
 
 impl Ema {
+    /// An average starting at the current values of `vars`.
     pub fn new(vars: &[(String, Var)], decay: f64) -> Result<Self> {
         let shadow = vars
             .iter()
@@ -163,6 +173,7 @@ impl Ema {
         Ok(Self { decay, shadow })
     }
 
+    /// Fold the current values of `vars` (the same list as at [`Ema::new`]) into the average.
     pub fn update(&mut self, vars: &[(String, Var)]) -> Result<()> {
         for (s, (_, v)) in self.shadow.iter_mut().zip(vars) {
             *s = ((&*s * self.decay)? + (v.as_tensor().detach() * (1.0 - self.decay))?)?;

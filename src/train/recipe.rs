@@ -13,27 +13,37 @@ use serde::{Deserialize, Serialize};
 
 use super::trainer::TrainConfig;
 
+/// A training preset of the IMLE-VLA authors (the value of `--recipe`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Recipe {
+    /// LIBERO from pi05_libero: chunk 50, batch 140, lr 1.25e-5, EMA 0.999, 10k steps.
     Libero,
+    /// DROID from pi05_droid: chunk 16, batch 96, lr 1.75e-5, EMA 0.99.
     Droid,
 }
 
 /// What a recipe fixes.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RecipeValues {
+    /// Peak learning rate.
     pub lr: f64,
+    /// AdamW's decoupled weight decay.
     pub weight_decay: f64,
+    /// EMA decay of the published head weights.
     pub ema: f64,
     /// The action chunk the recipe trains (the checkpoint's horizon must be this).
     pub chunk: usize,
+    /// Candidates per sample.
     pub m: usize,
+    /// Samples per step.
     pub batch_size: usize,
+    /// Total steps; `None`: the recipe records none, so the trainer's default applies.
     pub steps: Option<u64>,
 }
 
 impl Recipe {
+    /// The values this recipe fixes.
     pub fn values(self) -> RecipeValues {
         match self {
             Recipe::Libero => RecipeValues {
@@ -62,11 +72,17 @@ impl Recipe {
 /// Flags the user gave explicitly (`None`: not given); they win over the recipe.
 #[derive(Clone, Debug, Default)]
 pub struct Overrides {
+    /// `--lr`: peak learning rate.
     pub lr: Option<f64>,
+    /// `--weight-decay`.
     pub weight_decay: Option<f64>,
+    /// `--ema`: EMA decay.
     pub ema: Option<f64>,
+    /// `--m`: candidates per sample.
     pub m: Option<usize>,
+    /// `--batch-size`.
     pub batch_size: Option<usize>,
+    /// `--steps`: total steps.
     pub steps: Option<u64>,
 }
 

@@ -14,21 +14,30 @@ use super::sample::Sample;
 use super::trainer::{Objective, TrainConfig, Trainer};
 use crate::model::Pi05Config;
 
-/// Files a run writes in its output directory.
+/// The trained head (pi0.5 tensor names), in the run's output directory.
 pub const HEAD_FILE: &str = "head.safetensors";
+/// The whole model, written only when the backbone trains.
 pub const MODEL_FILE: &str = "model.safetensors";
+/// The folder of resume state (live weights, optimiser moments, EMA, `state.json`).
 pub const STATE_DIR: &str = "state";
+/// The training log, one JSON object per logged step, appended to across resumes.
 pub const LOG_FILE: &str = "log.jsonl";
 
+/// Where a run reads and writes, and how often.
 pub struct RunOptions {
+    /// The output directory (created if missing).
     pub out: PathBuf,
     /// Full checkpoint whose backbone is used (and trained, with `train_backbone`).
     pub backbone_file: PathBuf,
     /// Where the head's initial weights come from.
     pub head_init: PathBuf,
+    /// Save the head and state every N steps, and always at the end (0: only at the end).
     pub save_every: u64,
+    /// Log every N steps and at the last (0: never).
     pub log_every: u64,
+    /// Continue from `out/state` when it holds a saved state.
     pub resume: bool,
+    /// Draw a progress bar on stderr.
     pub progress: bool,
     /// Where the step runs (`train_device`); weights, optimiser state and EMA stay f32 there.
     pub device: Device,
@@ -49,10 +58,15 @@ pub fn train_device(cuda: bool) -> Result<Device> {
     Device::new_cuda(0).context("--device cuda: no usable CUDA GPU")
 }
 
+/// How a run went.
 pub struct RunSummary {
+    /// Loss of the first step this invocation ran (NaN when it ran none).
     pub first_loss: f32,
+    /// Loss of the last step (NaN when it ran none).
     pub last_loss: f32,
+    /// Steps per second of wall time in this invocation.
     pub steps_per_s: f64,
+    /// Steps done in all, earlier runs resumed from included.
     pub step: u64,
 }
 

@@ -17,10 +17,12 @@ pub use crate::preprocess::pipeline::SlotImages;
 use crate::preprocess::robot::MODEL_SLOTS;
 use crate::preprocess::tokenizer::PromptTokenizer;
 
+/// One training example, preprocessed as serving would preprocess the same observation.
 #[derive(Clone, Debug)]
 pub struct Sample {
     /// CHW [-1, 1] pixels per model camera slot (`MODEL_SLOTS` order); `None` when absent.
     pub images: Vec<Option<Vec<f32>>>,
+    /// The prompt's token ids, BOS first, unpadded.
     pub tokens: Vec<u32>,
     /// Normalised actions, row-major `[H, action_dim]` (padding dims zero).
     pub actions: Vec<f32>,
@@ -31,7 +33,9 @@ pub struct Sample {
 pub struct RawFrame {
     /// Images by model slot name.
     pub images: BTreeMap<String, RgbImage>,
+    /// The robot state, unnormalised.
     pub state: Vec<f32>,
+    /// The task text.
     pub prompt: String,
     /// `H` rows of robot actions (unnormalised).
     pub actions: Vec<Vec<f32>>,
@@ -40,11 +44,14 @@ pub struct RawFrame {
 /// The preprocessing of one checkpoint directory: the engine's own [`Preprocessor`], built the
 /// same way (`engine::preprocessor`), so training sees exactly the inputs serving does.
 pub struct SampleEncoder {
+    /// The checkpoint's resolved model configuration.
     pub cfg: Pi05Config,
     pre: Preprocessor,
 }
 
 impl SampleEncoder {
+    /// The encoder of the checkpoint in `dir` (its config, tokenizer and norm stats). Errors
+    /// when the config names no norm stats: training targets must be normalised.
     pub fn from_checkpoint(dir: &Path) -> Result<Self> {
         let ck = CheckpointConfig::load(dir)?;
         let cfg = ck.model.resolve()?;
@@ -101,6 +108,7 @@ impl SampleEncoder {
         Ok(self.pre.decode_actions(flat)?)
     }
 
+    /// The sample of one raw frame: its images, prompt tokens and normalised action chunk.
     pub fn encode(&self, f: &RawFrame) -> Result<Sample> {
         let (images, tokens) = self.encode_observation(&f.images, &f.state, &f.prompt)?;
         Ok(Sample {

@@ -21,6 +21,7 @@ use crate::model::names::{expected_tensors, Part};
 use crate::model::pi05::JointInputs;
 use crate::model::{ActionExpert, CimleOutput, Pi05Backbone, Pi05Config, PrefixInputs};
 
+/// What the action head is trained for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
@@ -30,8 +31,10 @@ pub enum Objective {
     Flow,
 }
 
+/// The settings of one training run (recorded in the run's `state/state.json`).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainConfig {
+    /// cIMLE (the head alone, backbone frozen unless `train_backbone`) or flow matching.
     pub objective: Objective,
     /// Candidates per sample (1: plain L2 regression).
     pub m: usize,
@@ -45,16 +48,28 @@ pub struct TrainConfig {
     /// `None`: all of them.
     #[serde(default)]
     pub action_dims: Option<usize>,
+    /// How the cIMLE generator's output is read (recorded in the head file for serving).
     pub output: CimleOutput,
+    /// Total optimisation steps of the run (a resumed run stops at the same total).
     pub steps: u64,
+    /// Samples per step, drawn with replacement.
     pub batch_size: usize,
+    /// Peak learning rate, reached after `warmup` steps.
     pub lr: f64,
+    /// Steps of linear warm-up from `lr / warmup` to `lr` (0: none).
     pub warmup: u64,
+    /// The learning rate at the last step as a fraction of `lr` (cosine decay after warm-up).
     pub final_lr_frac: f64,
+    /// AdamW's decoupled weight decay, per unit of learning rate.
     pub weight_decay: f64,
+    /// Largest global L2 gradient norm; larger gradients are scaled down (0: no clipping).
     pub clip: f64,
+    /// Decay of the weights' exponential moving average; `None`: no EMA, the live weights
+    /// are published.
     pub ema: Option<f64>,
+    /// Train the VLM backbone as well as the head (flow objective only).
     pub train_backbone: bool,
+    /// Seed of the batch, noise and time draws; with the step it fixes each step's RNG.
     pub seed: u64,
 }
 
@@ -85,9 +100,13 @@ impl Default for TrainConfig {
 /// What one step reports.
 #[derive(Clone, Debug, Serialize)]
 pub struct StepStats {
+    /// Steps done, this one included.
     pub step: u64,
+    /// The step's loss (0 when every sample was dropped).
     pub loss: f32,
+    /// The learning rate this step used.
     pub lr: f64,
+    /// Global L2 norm of the gradients before clipping (0 when nothing was trained).
     pub grad_norm: f64,
     /// Samples of the batch that were trained on (fewer when epsilon dropped some; at 0 the
     /// step updates nothing).
@@ -110,14 +129,18 @@ pub struct CimleStep {
     pub loss: Option<Tensor>,
 }
 
+/// A training run in memory: the model, its trainable variables, the optimiser and the EMA.
 pub struct Trainer {
+    /// The model's configuration (sizes, horizon, action width).
     pub cfg: Pi05Config,
+    /// The run's settings.
     pub tc: TrainConfig,
     backbone: Pi05Backbone,
     expert: ActionExpert,
     /// Every trainable variable, sorted by name (head first, then the backbone if trained).
     opt: AdamW,
     ema: Option<Ema>,
+    /// Optimisation steps done so far (restored by [`Trainer::load_state`]).
     pub step: u64,
     dev: Device,
 }
@@ -270,14 +293,18 @@ impl Trainer {
         })
     }
 
+    /// The action head being trained (live weights, not the EMA).
     pub fn expert(&self) -> &ActionExpert {
         &self.expert
     }
 
+    /// The VLM backbone (frozen unless `train_backbone`).
     pub fn backbone(&self) -> &Pi05Backbone {
         &self.backbone
     }
 
+    /// Every trainable variable with its checkpoint name: the head's sorted by name, then the
+    /// backbone's when it trains.
     pub fn vars(&self) -> &[(String, Var)] {
         self.opt.vars()
     }

@@ -21,13 +21,18 @@ use crate::train::sample::SampleEncoder;
 /// Waypoints of one sampled chunk, in world units.
 pub type Chunk = Vec<[f32; 2]>;
 
+/// How well many sampled chunks cover the two demonstrated modes ([`mode_metrics`]).
 #[derive(Clone, Debug, Serialize)]
 pub struct SampleMetrics {
+    /// Chunks evaluated.
     pub samples: usize,
+    /// Share of chunks within the validity radius of either mode, in [0, 1].
     pub valid_fraction: f64,
     /// Share of all samples nearest to (and valid for) the left / right mode.
     pub left: f64,
+    /// Share of all samples nearest to (and valid for) the right mode.
     pub right: f64,
+    /// Modes (0, 1 or 2) that at least 1% of the samples validly reach.
     pub modes_covered: usize,
     /// Total variation between the valid samples' mode histogram and (0.5, 0.5); 1 if none.
     pub balance_tv: f64,
@@ -131,10 +136,14 @@ fn observation(pos: [f32; 2]) -> Observation {
     }
 }
 
+/// Closed-loop results of one head in the simulator ([`closed_loop`]).
 #[derive(Clone, Debug, Serialize)]
 pub struct ClosedLoop {
+    /// Episodes run.
     pub episodes: usize,
+    /// Share of episodes that reached the goal without a collision, in [0, 1].
     pub success: f64,
+    /// Share of episodes that hit the obstacle at some point, in [0, 1].
     pub collision: f64,
     /// Final positions' side of the obstacle among successes: share passing right.
     pub right_share: f64,

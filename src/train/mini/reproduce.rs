@@ -17,20 +17,30 @@ use crate::model::{ActionHead, CimleHead, FlowHead};
 use crate::train::run::{self, RunOptions, HEAD_FILE, MODEL_FILE};
 use crate::train::trainer::{Objective, TrainConfig};
 
+/// The settings of `imle-vla mini-task reproduce`.
 #[derive(Clone, Debug)]
 pub struct ReproOptions {
+    /// Where `mini-task.md`, `.png` and `.json` are written.
     pub docs: PathBuf,
+    /// Scratch folder for the dataset, checkpoints and trained heads.
     pub work: PathBuf,
+    /// Demonstrations in the dataset.
     pub episodes: usize,
+    /// Steps of the "pretraining" (flow matching with the backbone trained).
     pub backbone_steps: u64,
+    /// Steps of each head on the frozen backbone.
     pub head_steps: u64,
+    /// Samples per training step.
     pub batch_size: usize,
-    /// Start observations and samples per observation for the mode metrics.
+    /// Start observations for the mode metrics.
     pub observations: usize,
+    /// Chunks sampled per start observation for the mode metrics.
     pub samples: usize,
+    /// Simulator episodes per head.
     pub closed_loop_episodes: usize,
     /// Copy the trained model (backbone, flow head, cimle m=2 head) here.
     pub default_model: Option<PathBuf>,
+    /// Draw training progress bars.
     pub progress: bool,
 }
 
@@ -59,6 +69,8 @@ fn copy(from: &Path, to: &Path) -> Result<()> {
     Ok(())
 }
 
+/// Run the whole experiment: dataset, pretraining, the four heads, their evaluation, and the
+/// report in `o.docs` (and the default model when asked).
 pub fn reproduce(o: &ReproOptions) -> Result<()> {
     let t_all = Instant::now();
     let cfg = mini_config();

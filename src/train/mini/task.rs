@@ -7,19 +7,27 @@ use rand_distr::{Distribution, Normal};
 
 use crate::preprocess::image::RgbImage;
 
+/// Centre of the round obstacle, `[x, y]` in the unit square.
 pub const OBSTACLE: [f32; 2] = [0.5, 0.5];
+/// Radius of the obstacle: closer to its centre is a collision.
 pub const OBSTACLE_R: f32 = 0.12;
+/// Centre of the goal, `[x, y]`.
 pub const GOAL: [f32; 2] = [0.5, 0.9];
+/// Radius of the goal: closer to its centre counts as arrived.
 pub const GOAL_R: f32 = 0.06;
 /// Steps of a demonstration.
 pub const EPISODE_STEPS: usize = 32;
 /// Nominal sideways amplitude of a demonstration and its spread across demonstrations.
 pub const AMPLITUDE: f32 = 0.28;
+/// Standard deviation of a demonstration's amplitude around [`AMPLITUDE`].
 pub const AMPLITUDE_STD: f32 = 0.02;
 /// Largest displacement the robot makes in one step.
 pub const MAX_SPEED: f32 = 0.08;
+/// Side in pixels of the square camera image.
 pub const IMAGE_SIZE: u32 = 32;
+/// The task text of every episode.
 pub const TASK: &str = "go around the obstacle to the green goal";
+/// The dataset key of the one camera.
 pub const CAMERA_KEY: &str = "observation.images.base_0_rgb";
 
 /// A start position drawn as the demonstrations draw it.
@@ -37,11 +45,16 @@ pub fn path_point(start: [f32; 2], side: f32, amplitude: f32, u: f32) -> [f32; 2
 
 /// One demonstration: states `p(k/T)` and actions `p((k+1)/T)` (absolute target positions).
 pub struct Demo {
+    /// The robot's position `[x, y]` at each of the [`EPISODE_STEPS`] steps.
     pub states: Vec<[f32; 2]>,
+    /// The position commanded at each step: the next state.
     pub actions: Vec<[f32; 2]>,
+    /// The side the obstacle is passed on: -1 left, +1 right.
     pub side: f32,
 }
 
+/// Draw one demonstration: a random start, a fair coin for the side, an amplitude around
+/// [`AMPLITUDE`].
 pub fn demonstration(rng: &mut impl Rng) -> Demo {
     let start = random_start(rng);
     let side = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
@@ -131,12 +144,16 @@ pub fn render(pos: [f32; 2]) -> RgbImage {
 
 /// The simulator: the robot moves toward each commanded position, at most `MAX_SPEED` a step.
 pub struct Sim {
+    /// The robot's position `[x, y]`, kept inside the unit square.
     pub pos: [f32; 2],
+    /// Every position so far, the start first.
     pub path: Vec<[f32; 2]>,
+    /// Whether any step so far passed through the obstacle.
     pub collided: bool,
 }
 
 impl Sim {
+    /// A robot standing at `start`.
     pub fn new(start: [f32; 2]) -> Self {
         Self {
             pos: start,
@@ -145,6 +162,7 @@ impl Sim {
         }
     }
 
+    /// Move toward `target` by at most [`MAX_SPEED`], noting a collision on the way.
     pub fn step(&mut self, target: [f32; 2]) {
         let d = [target[0] - self.pos[0], target[1] - self.pos[1]];
         let n = (d[0] * d[0] + d[1] * d[1]).sqrt();
@@ -168,10 +186,12 @@ impl Sim {
         self.path.push(next);
     }
 
+    /// Whether the robot is now inside the goal.
     pub fn at_goal(&self) -> bool {
         dist(self.pos, GOAL) < GOAL_R
     }
 
+    /// Whether the robot is at the goal without ever having hit the obstacle.
     pub fn success(&self) -> bool {
         !self.collided && self.at_goal()
     }
