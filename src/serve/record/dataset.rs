@@ -26,12 +26,19 @@ use crate::serve::pb;
 /// `frame_index / NOMINAL_FPS` and the real receipt times are in `imle_vla.received_unix_ms`.
 pub const NOMINAL_FPS: f64 = 10.0;
 
+/// Column of the request as received: protobuf `InferRequest` bytes, seed included.
 pub const REQUEST: &str = "imle_vla.request";
+/// Column of the whole answered chunk, row-major `[horizon, action_dim]` floats.
 pub const ACTIONS: &str = "imle_vla.actions";
+/// Column of the name of the head that answered.
 pub const HEAD: &str = "imle_vla.head";
+/// Column of that head's version, as `imle_vla_model_info` names it.
 pub const HEAD_VERSION: &str = "imle_vla.head_version";
+/// Column of the robot session number (also in `meta/episodes`).
 pub const SESSION: &str = "imle_vla.session";
+/// Column of the server's total time for the request, milliseconds.
 pub const TOTAL_MS: &str = "imle_vla.total_ms";
+/// Column of the wall-clock receipt time, milliseconds since the Unix epoch.
 pub const RECEIVED_UNIX_MS: &str = "imle_vla.received_unix_ms";
 
 /// The dataset key of a model camera slot (`observation.images.base_0_rgb`): the trainer maps a
@@ -43,29 +50,41 @@ pub fn camera_key(slot: &str) -> String {
 /// One recorded request, ready to be written (images already PNG-encoded).
 #[derive(Clone, Debug)]
 pub struct Row {
+    /// The robot session's number in this recording (0, 1, ... in order of first request).
     pub session: i64,
     /// Position in the robot session (over every file and episode of it).
     pub session_frame: i64,
+    /// Index of the prompt in `meta/tasks.parquet`.
     pub task_index: i64,
     /// PNG bytes, one per camera in the recording's camera order.
     pub images: Vec<Vec<u8>>,
+    /// The robot state as the client sent it (unnormalised).
     pub state: Vec<f32>,
     /// The chunk's first action (what the robot executes next).
     pub action: Vec<f32>,
     /// The whole chunk, row-major `[horizon, action_dim]`.
     pub actions: Vec<f32>,
+    /// Rows of `actions`.
     pub horizon: i64,
     /// The request as received (protobuf), seed included.
     pub request: Vec<u8>,
+    /// The request's id as the client chose it (may be empty).
     pub request_id: String,
+    /// The head that answered.
     pub head: String,
+    /// Its version, as `imle_vla_model_info` names it.
     pub head_version: String,
+    /// The served model's id.
     pub model_id: String,
+    /// `grpc`, `http` or `websocket`.
     pub transport: String,
+    /// The noise seed; `None` when the request carried its noise otherwise.
     pub seed: Option<u64>,
+    /// Wall-clock receipt time, milliseconds since the Unix epoch.
     pub received_unix_ms: i64,
     /// Queue, backbone, head and total times, milliseconds.
     pub timings_ms: [f64; 4],
+    /// Requests in the engine batch this one ran in.
     pub batch_size: i64,
 }
 
@@ -80,8 +99,11 @@ impl Row {
 /// Where a row lands: assigned when its file is written.
 #[derive(Clone, Copy, Debug)]
 pub struct Placement {
+    /// The episode (one session's run of frames with one task) the row belongs to.
     pub episode_index: i64,
+    /// Position within that episode, from 0.
     pub frame_index: i64,
+    /// Position in the whole recording, from 0 (LeRobot's global `index`).
     pub index: i64,
 }
 
@@ -320,13 +342,21 @@ pub fn tasks_batch(tasks: &BTreeMap<i64, String>) -> Result<RecordBatch> {
 /// One row of `meta/episodes`: an episode's extent and file.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct EpisodeMeta {
+    /// The episode's number in the recording.
     pub episode_index: i64,
+    /// Frames in it.
     pub length: i64,
+    /// Global `index` of its first frame (`dataset_from_index`).
     pub from: i64,
+    /// Global `index` one past its last frame (`dataset_to_index`).
     pub to: i64,
+    /// Chunk folder number of its data file (`data/chunk_index`).
     pub chunk: i64,
+    /// File number of its data file within the chunk (`data/file_index`).
     pub file: i64,
+    /// Index of its task in `meta/tasks.parquet`.
     pub task_index: i64,
+    /// The robot session it comes from.
     pub session: i64,
 }
 
@@ -374,14 +404,21 @@ pub fn episodes_batch(episodes: &[EpisodeMeta]) -> Result<RecordBatch> {
 /// One recorded request as replay reads it back.
 #[derive(Clone, Debug)]
 pub struct Recorded {
+    /// The request as received, decoded (with the seed the server used).
     pub request: pb::InferRequest,
     /// The actions the server answered with.
     pub actions: Vec<f32>,
+    /// The head that answered.
     pub head: String,
+    /// Its version at the time.
     pub head_version: String,
+    /// The robot session number.
     pub session: i64,
+    /// The server's total time for the request, milliseconds.
     pub total_ms: f64,
+    /// Wall-clock receipt time, milliseconds since the Unix epoch.
     pub received_unix_ms: i64,
+    /// Global frame index in the recording.
     pub index: i64,
 }
 
