@@ -13,24 +13,37 @@ pub use super::stats::percentile;
 use crate::serve::pb::policy_service_client::PolicyServiceClient;
 use crate::serve::{pb, start, BatcherConfig, PolicyModel, ServeConfig};
 
+/// What load to generate.
 #[derive(Clone, Debug)]
 pub struct LoadConfig {
+    /// Simulated robots, each with its own connection and one request in flight.
     pub robots: usize,
+    /// Length of the measured window, after every robot's warm-up.
     pub duration: Duration,
     /// Requests per robot before measuring (connection set-up, first batches).
     pub warmup_requests: usize,
+    /// The head every request names (empty: the server's default head).
     pub head: String,
+    /// Flow steps every request asks for; `None`: the head's default.
     pub flow_steps: Option<u32>,
 }
 
+/// What a load run measured (over the measured window only).
 #[derive(Clone, Debug)]
 pub struct LoadReport {
+    /// Robots that ran.
     pub robots: usize,
+    /// Successful responses in the window.
     pub requests: usize,
+    /// Responses in the window that carried an error status.
     pub errors: usize,
+    /// Length of the window, from its start until the last robot stopped.
     pub elapsed: Duration,
+    /// Successful responses per second over the window, all robots together.
     pub hz: f64,
+    /// Median client-side round-trip latency of the successful requests, ms.
     pub p50_ms: f64,
+    /// 99th percentile of the same latencies, ms.
     pub p99_ms: f64,
     /// Requests per backbone pass, estimated from the responses' batch sizes (a batch of b
     /// contributes b responses of weight 1/b).
@@ -271,14 +284,18 @@ pub async fn heap_bytes(http: SocketAddr) -> Option<(f64, f64)> {
 /// and free (when its metrics were given and readable).
 #[derive(Clone, Copy, Debug)]
 pub struct SoakSample {
+    /// Seconds since the load started.
     pub at: f64,
+    /// The server's resident set size, bytes.
     pub rss: u64,
+    /// `(heap in use, allocator free)` bytes from the server's metrics; `None` when unreadable.
     pub heap: Option<(f64, f64)>,
 }
 
 /// What a soak run measured.
 #[derive(Clone, Debug)]
 pub struct SoakReport {
+    /// The load run's own report.
     pub load: LoadReport,
     /// (seconds since the load started, server RSS bytes), every sampling interval.
     pub samples: Vec<(f64, u64)>,
@@ -286,7 +303,9 @@ pub struct SoakReport {
     pub heap_samples: Vec<SoakSample>,
     /// RSS at the end of the warm-up (the baseline) and at the end of the run.
     pub warm_rss: u64,
+    /// RSS at the end of the run, bytes.
     pub final_rss: u64,
+    /// Largest RSS sampled after the warm-up, bytes.
     pub max_rss: u64,
 }
 

@@ -21,14 +21,19 @@ pub const BATCH_TOLERANCE: f32 = 1e-5;
 /// The outcome of one replayed request.
 #[derive(Clone, Debug)]
 pub struct Replayed {
+    /// The recorded request's id.
     pub request_id: String,
+    /// The robot session it was recorded in.
     pub session: i64,
+    /// The head that answered it when recorded.
     pub head: String,
     /// Largest |new - recorded| over the chunk; `None` when the request failed or the shapes differ.
     pub max_abs_diff: Option<f32>,
-    /// The server's total time when it was recorded, and this replay's (prepare + its batch), ms.
+    /// The server's total time when it was recorded, ms.
     pub recorded_ms: f64,
+    /// This replay's time for the request's whole batch (prepare + inference), ms.
     pub replay_ms: f64,
+    /// Why the request failed or cannot be compared; `None`: it ran and was compared.
     pub error: Option<String>,
 }
 
@@ -103,15 +108,21 @@ pub fn replay<M: PolicyModel>(model: &M, recorded: &[Recorded], batch: usize) ->
 /// Totals over a replay.
 #[derive(Clone, Debug)]
 pub struct Summary {
+    /// Requests replayed.
     pub requests: usize,
+    /// Requests with an error (not run, or not comparable).
     pub failed: usize,
     /// Requests whose actions equal the recorded ones exactly.
     pub identical: usize,
+    /// Largest |new - recorded| over every compared request (0 when none was compared).
     pub max_abs_diff: f32,
+    /// Median recorded server time, ms.
     pub recorded_p50_ms: f64,
+    /// Median replay time (per batch, as in [`Replayed::replay_ms`]), ms.
     pub replay_p50_ms: f64,
 }
 
+/// The totals of `rows`.
 pub fn summarize(rows: &[Replayed]) -> Summary {
     let median = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);

@@ -12,38 +12,81 @@ use crate::preprocess::PreprocessError;
 /// client strings in them are bounded (`echo`).
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum ValidationError {
+    /// The request names a head the model does not have.
     #[error("unknown head `{name}`; available: {known}")]
-    UnknownHead { name: String, known: String },
+    UnknownHead {
+        /// The name asked for (bounded by `echo`).
+        name: String,
+        /// The model's heads, comma-separated.
+        known: String,
+    },
+    /// The request asks for `cimle` but the model has no cIMLE head.
     #[error(
         "this model has no cIMLE head (heads: {known}): its checkpoint holds no trained one-step \
          generator. Ask for head `flow` with `flow_steps: 1` for a one-step flow sample, or add \
          a cIMLE head: serve with --cimle-weights FILE (a head from `imle-vla train`), or pair an \
          IMLE-VLA checkpoint with this one by `imle-vla compose`"
     )]
-    NoCimleHead { known: String },
+    NoCimleHead {
+        /// The model's heads, comma-separated.
+        known: String,
+    },
+    /// `flow_steps` given for a head that runs a single pass.
     #[error(
         "flow_steps {steps} given, but head `{head}` runs one pass: flow_steps is only \
          meaningful for a multi-step head"
     )]
-    StepsOnOneStepHead { head: String, steps: u32 },
+    StepsOnOneStepHead {
+        /// The head's name.
+        head: String,
+        /// The steps asked for.
+        steps: u32,
+    },
+    /// `flow_steps` is 0 or above the head's maximum.
     #[error("flow_steps {steps} outside 1..={max} for head `{head}`")]
-    FlowSteps { head: String, steps: u32, max: u32 },
+    FlowSteps {
+        /// The head's name.
+        head: String,
+        /// The steps asked for.
+        steps: u32,
+        /// The head's largest step count.
+        max: u32,
+    },
+    /// Images under camera names the model does not know.
     #[error("unknown camera{} {names}; this model has: {known}", plural(*.count))]
     UnknownCameras {
+        /// The unknown names, quoted and bounded by `echo`.
         names: String,
+        /// How many names are unknown.
         count: usize,
+        /// The model's cameras, comma-separated.
         known: String,
     },
+    /// Cameras the model requires are absent.
     #[error("{} required but missing", required(names))]
-    MissingCameras { names: Vec<String> },
+    MissingCameras {
+        /// The required cameras not sent, in the model's order.
+        names: Vec<String>,
+    },
+    /// The state vector has the wrong length for the robot.
     #[error("state has {got} values, expected {want} ({robot})")]
     StateLength {
+        /// Values sent.
         got: usize,
+        /// Values the model takes.
         want: usize,
+        /// The model's robot preset.
         robot: String,
     },
+    /// A state value is NaN or infinite.
     #[error("state value {index} is not finite (state[{index}] = {value})")]
-    StateNotFinite { index: usize, value: f32 },
+    StateNotFinite {
+        /// Position of the first such value.
+        index: usize,
+        /// The value.
+        value: f32,
+    },
+    /// The prompt is empty or whitespace only.
     #[error("prompt is empty")]
     EmptyPrompt,
     /// The tokenised prompt is too long, or the tokenizer refused it.
@@ -52,16 +95,32 @@ pub enum ValidationError {
     /// An image that does not decode or has impossible sizes.
     #[error(transparent)]
     Image(PreprocessError),
+    /// Explicit initial noise of the wrong length.
     #[error("initial noise has {got} values, expected {want} (horizon x model action dim)")]
-    NoiseLength { got: usize, want: usize },
+    NoiseLength {
+        /// Values sent.
+        got: usize,
+        /// Values needed: horizon x model action dim.
+        want: usize,
+    },
+    /// An explicit noise value is NaN or infinite.
     #[error("initial noise value {index} is not finite ({value})")]
-    NoiseNotFinite { index: usize, value: f32 },
+    NoiseNotFinite {
+        /// Position of the first such value.
+        index: usize,
+        /// The value.
+        value: f32,
+    },
+    /// An explicit noise value is too far out to be standard normal noise.
     #[error(
         "initial noise value {index} is {value}; standard normal noise is bounded to |z| <= {bound}"
     )]
     NoiseTooLarge {
+        /// Position of the first such value.
         index: usize,
+        /// The value.
         value: f32,
+        /// The largest magnitude accepted.
         bound: f32,
     },
 }
@@ -77,6 +136,8 @@ pub enum ValidationKind {
 }
 
 impl ValidationError {
+    /// Whether the request names something absent ([`ValidationKind::NotFound`]) or is
+    /// malformed ([`ValidationKind::Invalid`]).
     pub fn kind(&self) -> ValidationKind {
         match self {
             Self::UnknownHead { .. } | Self::NoCimleHead { .. } => ValidationKind::NotFound,

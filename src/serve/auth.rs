@@ -9,6 +9,7 @@ use axum::middleware::Next;
 use axum::response::Response;
 use subtle::ConstantTimeEq;
 
+/// The server's API key setting; the default has no key, and every request passes.
 #[derive(Clone, Default)]
 pub struct Auth {
     key: Option<Vec<u8>>,
@@ -27,6 +28,7 @@ impl std::fmt::Debug for Auth {
 }
 
 impl Auth {
+    /// A key rule; `None` or an empty key turns authentication off.
     pub fn new(key: Option<String>, protect_health: bool) -> Self {
         Self {
             key: key.filter(|k| !k.is_empty()).map(String::into_bytes),
@@ -34,6 +36,7 @@ impl Auth {
         }
     }
 
+    /// Whether a key is configured.
     pub fn enabled(&self) -> bool {
         self.key.is_some()
     }
@@ -66,6 +69,8 @@ pub struct KeyGuard {
 }
 
 impl KeyGuard {
+    /// The rule for a router whose `health_paths` (exact paths) are of the health family;
+    /// `reject` builds the transport's 401 response.
     pub fn new(
         auth: Auth,
         health_paths: &'static [&'static str],

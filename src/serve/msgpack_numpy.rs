@@ -14,22 +14,31 @@ use super::error::echo;
 /// Deepest nesting accepted, so hostile input cannot exhaust the stack.
 const MAX_DEPTH: usize = 16;
 
+/// A decoded NumPy array; its bytes match its dtype and shape (checked when decoding).
 #[derive(Clone, Debug, PartialEq)]
 pub struct NdArray {
+    /// The NumPy dtype string, little-endian or byte-order free (`"<f4"`, `"|u1"`).
     pub dtype: String,
+    /// The dimensions, outermost first (empty for a 0-d array).
     pub shape: Vec<usize>,
+    /// The elements in C order, little-endian.
     pub data: Vec<u8>,
 }
 
 /// One observation entry after decoding.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Item {
+    /// An ndarray.
     Array(NdArray),
+    /// A msgpack number or numeric NumPy scalar, as f64.
     Number(f64),
+    /// A string (str, or bin that is valid UTF-8).
     Text(String),
+    /// A boolean (or NumPy bool scalar).
     Bool(bool),
     /// A plain msgpack list of numbers (a Python list).
     List(Vec<f64>),
+    /// Anything else (nil, a mixed list, binary that is not UTF-8, ...).
     Other,
 }
 
@@ -202,10 +211,12 @@ fn dtype_width(dtype: &str) -> Result<usize, String> {
 }
 
 impl NdArray {
+    /// Number of elements (the product of the shape; 1 for a 0-d array).
     pub fn len(&self) -> usize {
         self.shape.iter().product()
     }
 
+    /// Whether the array has no elements.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
@@ -244,10 +255,12 @@ impl NdArray {
         }
     }
 
+    /// Whether the dtype is a float (`f2`, `f4`, `f8`).
     pub fn is_float(&self) -> bool {
         self.kind().starts_with('f')
     }
 
+    /// Whether the dtype is `u1` (image bytes).
     pub fn is_u8(&self) -> bool {
         self.kind() == "u1"
     }

@@ -48,12 +48,16 @@ const CLOSE_TOO_BIG: u16 = 1009;
 /// whose values are concatenated into the state vector.
 #[derive(Debug)]
 pub struct ObsKeys {
+    /// The robot family (`droid`, `libero`), as robot presets name it.
     pub name: &'static str,
+    /// `(openpi observation key, model camera slot)` pairs.
     pub cameras: &'static [(&'static str, &'static str)],
+    /// Observation keys whose values, concatenated in this order, make the state vector.
     pub state: &'static [&'static str],
 }
 
 // These mirror openpi's DroidInputs / LiberoInputs key mapping.
+/// DROID's keys: exterior and wrist cameras, joint positions then gripper position.
 pub const DROID: ObsKeys = ObsKeys {
     name: "droid",
     cameras: &[
@@ -62,6 +66,7 @@ pub const DROID: ObsKeys = ObsKeys {
     ],
     state: &["observation/joint_position", "observation/gripper_position"],
 };
+/// LIBERO's keys: the agent-view and wrist cameras, and one state array.
 pub const LIBERO: ObsKeys = ObsKeys {
     name: "libero",
     cameras: &[
@@ -280,6 +285,8 @@ impl<M: PolicyModel> Clone for WsState<M> {
     }
 }
 
+/// The websocket port's routes: `GET /healthz`, and an openpi session on any other path (behind
+/// the API key when one is set; refused with 503 while not ready or at `max_sessions`).
 pub fn router<M: PolicyModel>(
     state: Arc<AppState<M>>,
     sessions: Sessions,

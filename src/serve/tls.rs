@@ -54,6 +54,9 @@ pub struct TlsListener {
 }
 
 impl TlsListener {
+    /// Accept on `tcp` and handshake each connection with `config` on its own task; a
+    /// handshake that fails or exceeds 10 s drops that connection only. Errors only when the
+    /// listener's address cannot be read. Call within a tokio runtime.
     pub fn new(tcp: TcpListener, config: Arc<ServerConfig>) -> io::Result<Self> {
         let local = tcp.local_addr()?;
         let (tx, rx) = mpsc::channel(64);

@@ -48,8 +48,11 @@ impl Default for Limits {
 /// A request within the wire limits, ready for `prepare`.
 #[derive(Debug)]
 pub struct Validated {
+    /// The observation: images, state and prompt.
     pub obs: Observation,
+    /// Head, flow steps and noise source.
     pub params: InferParams,
+    /// When the answer stops being useful (receipt + `deadline_ms`); `None`: no deadline.
     pub deadline: Option<Instant>,
 }
 

@@ -204,9 +204,12 @@ pub fn train(a: TrainArgs) -> Result<()> {
 pub enum MiniTaskCommand {
     /// Write the miniature task's demonstrations as a LeRobot v3 dataset.
     MakeDataset {
+        /// Folder to write the dataset to (created if missing).
         dir: PathBuf,
+        /// Number of demonstrations.
         #[arg(long, default_value_t = 200)]
         episodes: usize,
+        /// Seed of the starts, sides and amplitudes.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Store the camera frames as lossless mp4 videos (needs ffmpeg) instead of PNGs.
@@ -216,37 +219,55 @@ pub enum MiniTaskCommand {
     /// Render the miniature's camera view with the robot at (X, Y) to a PNG (e.g. for a request
     /// to the built-in model).
     Render {
+        /// The robot's x in the unit square.
         #[arg(allow_negative_numbers = true)]
         x: f32,
+        /// The robot's y in the unit square.
         #[arg(allow_negative_numbers = true)]
         y: f32,
+        /// The PNG file to write.
         out: PathBuf,
     },
     /// A fresh miniature checkpoint (random weights, tokenizer, the dataset's norm stats).
-    InitCheckpoint { dir: PathBuf, dataset: PathBuf },
+    InitCheckpoint {
+        /// Folder to write the checkpoint to (created if missing).
+        dir: PathBuf,
+        /// The miniature dataset whose norm stats the checkpoint takes.
+        dataset: PathBuf,
+    },
     /// Train every head, evaluate, write the table and plot (and optionally the default model).
     Reproduce {
+        /// Folder for mini-task.md, .png and .json.
         #[arg(long, default_value = "docs")]
         out: PathBuf,
+        /// Scratch folder for the dataset, checkpoints and heads.
         #[arg(long, default_value = "target/mini-task")]
         work: PathBuf,
+        /// Demonstrations in the dataset.
         #[arg(long, default_value_t = 200)]
         episodes: usize,
+        /// Steps of the pretraining (flow matching with the backbone trained).
         #[arg(long, default_value_t = 2000)]
         backbone_steps: u64,
+        /// Steps of each head on the frozen backbone.
         #[arg(long, default_value_t = 1500)]
         head_steps: u64,
+        /// Samples per training step.
         #[arg(long, default_value_t = 32)]
         batch_size: usize,
+        /// Start observations for the mode metrics.
         #[arg(long, default_value_t = 8)]
         observations: usize,
+        /// Chunks sampled per start observation.
         #[arg(long, default_value_t = 1000)]
         samples: usize,
+        /// Simulator episodes per head.
         #[arg(long, default_value_t = 100)]
         closed_loop_episodes: usize,
         /// Also copy the trained model here (e.g. assets/default-model).
         #[arg(long)]
         default_model: Option<PathBuf>,
+        /// Hide the progress bars.
         #[arg(long)]
         no_progress: bool,
     },
