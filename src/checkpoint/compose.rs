@@ -19,6 +19,7 @@ use crate::model::CimleOutput;
 /// What `compose` checked and wrote.
 #[derive(Debug)]
 pub struct Composed {
+    /// The folder written.
     pub out: PathBuf,
     /// Backbone tensors compared (all equal).
     pub backbone_tensors: usize,

@@ -14,11 +14,14 @@ use crate::model::{CimleOutput, Pi05Config};
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum ModelSpec {
+    /// A preset name: `pi05`, `pi05_droid`, `pi05_libero`, `small-droid` or `tiny`.
     Preset(String),
+    /// Every size given in the JSON object.
     Explicit(Box<Pi05Config>),
 }
 
 impl ModelSpec {
+    /// The sizes, checked; errors on an unknown preset or inconsistent sizes.
     pub fn resolve(&self) -> Result<Pi05Config> {
         let cfg = match self {
             ModelSpec::Preset(name) => Pi05Config::preset(name).with_context(|| {
@@ -31,11 +34,14 @@ impl ModelSpec {
     }
 }
 
+/// The flow-matching head's settings.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FlowHeadConfig {
+    /// Euler steps when a request names none (default 10).
     #[serde(default = "default_flow_steps")]
     pub default_steps: u32,
+    /// Most Euler steps a request may ask for (default 50).
     #[serde(default = "default_max_flow_steps")]
     pub max_steps: u32,
     /// A separate head file (same tensor names as the expert); default: the main weights.
@@ -43,6 +49,7 @@ pub struct FlowHeadConfig {
     pub weights: Option<String>,
 }
 
+/// The cIMLE head's settings.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CimleHeadConfig {
@@ -65,11 +72,14 @@ impl Default for FlowHeadConfig {
     }
 }
 
+/// Which heads a checkpoint serves.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HeadsConfig {
+    /// The flow head; `None`: not served.
     #[serde(default)]
     pub flow: Option<FlowHeadConfig>,
+    /// The cIMLE head; `None`: not served.
     #[serde(default)]
     pub cimle: Option<CimleHeadConfig>,
 }
@@ -88,21 +98,28 @@ impl Default for HeadsConfig {
 /// The prompt layout (defined with the rest of the prompt rules in `preprocess::prompt`).
 pub use crate::preprocess::prompt::PromptFormat as PromptStyle;
 
+/// A checkpoint folder's `config.json`; file names are relative to the folder.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CheckpointConfig {
+    /// The id reported in metadata and metrics (default `pi05`).
     #[serde(default = "default_model_id")]
     pub model_id: String,
+    /// The model's sizes.
     pub model: ModelSpec,
+    /// The main weights file (default `model.safetensors`).
     #[serde(default = "default_weights")]
     pub weights: String,
+    /// The heads served (default: the flow head only).
     #[serde(default)]
     pub heads: HeadsConfig,
     /// Head used when a request names none (default: `cimle` if present, else `flow`).
     #[serde(default)]
     pub default_head: Option<String>,
+    /// The tokenizer file: `tokenizer.json` (the default) or a SentencePiece `.model`.
     #[serde(default = "default_tokenizer")]
     pub tokenizer: String,
+    /// The prompt's token budget, BOS included (default 200).
     #[serde(default = "default_max_token_len")]
     pub max_token_len: usize,
     /// Robot preset: camera keys, state layout, action dims (`droid`, `libero`, `generic`).
@@ -114,6 +131,7 @@ pub struct CheckpointConfig {
     /// Zero-pad the normalised state to this length before discretising (LeRobot's first pi0.5).
     #[serde(default)]
     pub state_pad_to: Option<usize>,
+    /// Whose prompt text to follow where openpi and LeRobot differ (default `openpi`).
     #[serde(default)]
     pub prompt_style: PromptStyle,
     /// Which copy to read from a main weights file holding both `model.*` and `model_ema.*`.
@@ -137,8 +155,11 @@ pub struct CheckpointConfig {
 pub struct RobotLayout {
     /// `(client key, model slot)`.
     pub cameras: Vec<(String, String)>,
+    /// The client key of the state vector (`observation.state`).
     pub state_key: String,
+    /// Length of the state vector.
     pub state_dim: usize,
+    /// The robot's action dims (the model's chunk is trimmed to these).
     pub action_dim: usize,
 }
 
@@ -181,6 +202,7 @@ impl CheckpointConfig {
             .with_context(|| format!("{} does not describe a model", path.display()))
     }
 
+    /// Parse a `config.json` text; unknown fields are an error.
     pub fn from_json(text: &str) -> Result<Self> {
         Ok(serde_json::from_str(text)?)
     }
@@ -190,6 +212,7 @@ impl CheckpointConfig {
         Ok(super::detect(dir, &super::DetectOptions::default())?.config)
     }
 
+    /// Write `dir/config.json` (pretty-printed).
     pub fn save(&self, dir: &Path) -> Result<()> {
         let path = dir.join("config.json");
         std::fs::write(&path, serde_json::to_string_pretty(self)? + "\n")

@@ -48,6 +48,7 @@ pub enum Format {
 }
 
 impl Format {
+    /// The short name reported in metadata (`imle-vla`, `lerobot`, ...).
     pub fn as_str(self) -> &'static str {
         match self {
             Format::Native => "imle-vla",
@@ -58,6 +59,7 @@ impl Format {
         }
     }
 
+    /// A human description for `imle-vla inspect` and error messages.
     pub fn describe(self) -> &'static str {
         match self {
             Format::Native => "imle-vla's own config.json",
@@ -109,15 +111,20 @@ pub struct DetectOptions {
 /// Something the folder lacks, and how to fix it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Missing {
+    /// What is absent (e.g. `normalisation stats`).
     pub what: String,
+    /// What happens without it and how to supply it.
     pub fix: String,
 }
 
 /// A recognised folder: the translated config and what was found on the way.
 #[derive(Clone, Debug)]
 pub struct Detected {
+    /// The checkpoint folder.
     pub dir: PathBuf,
+    /// The format recognised.
     pub format: Format,
+    /// The folder described as our own `config.json` would describe it.
     pub config: CheckpointConfig,
     /// How the model sizes were decided.
     pub sizes: String,
@@ -125,6 +132,8 @@ pub struct Detected {
     pub notes: Vec<String>,
     /// Things a user should supply (a tokenizer, norm stats, a flag).
     pub missing: Vec<Missing>,
+    /// How the main weights file names its tensors ([`Naming::describe`]), or why it could not
+    /// be read.
     pub naming: String,
     /// The expert's role and where it came from ("use_imle: true", "--expert-role", "default").
     pub expert_role: Option<(ExpertRole, String)>,

@@ -13,6 +13,7 @@ use super::tensors::TensorTable;
 /// How the sizes were decided, for the report.
 #[derive(Clone, Debug, PartialEq)]
 pub struct InferredSizes {
+    /// The sizes decided.
     pub cfg: Pi05Config,
     /// e.g. "gemma_2b + gemma_300m (as config.json declares)" or "the `tiny` preset's".
     pub source: String,

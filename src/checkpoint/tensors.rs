@@ -20,11 +20,14 @@ use crate::model::Pi05Config;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum WeightSet {
+    /// The trained weights (`model.*`).
     Main,
+    /// Their exponential moving average (`model_ema.*`).
     Ema,
 }
 
 impl WeightSet {
+    /// `main` or `ema`, as config files and metadata spell it.
     pub fn as_str(self) -> &'static str {
         match self {
             WeightSet::Main => "main",
@@ -58,6 +61,7 @@ pub enum Naming {
 }
 
 impl Naming {
+    /// A human description for logs and error messages.
     pub fn describe(&self) -> &'static str {
         match self {
             Naming::Openpi => "openpi (no prefix)",
@@ -72,7 +76,9 @@ impl Naming {
 /// LoRA factors found in a file are merged as `W + (alpha / r) B A` (PEFT's scaling).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LoraScale {
+    /// The LoRA rank (rows of A, columns of B).
     pub r: usize,
+    /// PEFT's `lora_alpha`; the update is scaled by `alpha / r`.
     pub alpha: f64,
 }
 
@@ -80,24 +86,48 @@ pub struct LoraScale {
 /// tensor.
 #[derive(Debug, thiserror::Error)]
 pub enum CheckpointError {
+    /// The file could not be mapped, or a tensor in it could not be read.
     #[error("cannot open checkpoint {path}: {source}")]
     Open {
+        /// The safetensors file.
         path: PathBuf,
+        /// What candle reported.
         source: candle_core::Error,
     },
+    /// The file does not exist.
     #[error("cannot open checkpoint {path}: no such file")]
-    Missing { path: PathBuf },
+    Missing {
+        /// The path looked for.
+        path: PathBuf,
+    },
+    /// Tensors missing, of the wrong shape or dtype, or not part of the configured model.
     #[error("checkpoint {path} does not match the model it should hold:\n{problems}")]
-    Mismatch { path: PathBuf, problems: String },
+    Mismatch {
+        /// The safetensors file.
+        path: PathBuf,
+        /// One indented line per problem.
+        problems: String,
+    },
+    /// A used tensor holds NaN or infinite values.
     #[error("checkpoint {path}: tensor {tensor} holds non-finite values ({count} of {total}); the file is damaged or the training diverged, so it is refused rather than served")]
     NonFinite {
+        /// The safetensors file.
         path: PathBuf,
+        /// The tensor's canonical name.
         tensor: String,
+        /// Non-finite elements in it.
         count: usize,
+        /// All its elements.
         total: usize,
     },
+    /// Any other reason a file is refused (no such weight set, LoRA parts it cannot merge, ...).
     #[error("checkpoint {path}: {message}")]
-    Other { path: PathBuf, message: String },
+    Other {
+        /// The safetensors file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
 }
 
 #[derive(Clone)]
@@ -309,9 +339,11 @@ impl TensorTable {
         })
     }
 
+    /// The safetensors file.
     pub fn path(&self) -> &Path {
         &self.path
     }
+    /// How the file names its tensors.
     pub fn naming(&self) -> &Naming {
         &self.naming
     }
@@ -323,9 +355,11 @@ impl TensorTable {
     pub fn sets_in_file(&self) -> &[WeightSet] {
         &self.sets
     }
+    /// Every canonical tensor name the table resolves, sorted.
     pub fn names(&self) -> impl Iterator<Item = &String> {
         self.entries.keys()
     }
+    /// Whether the table has a tensor of this canonical name.
     pub fn contains(&self, name: &str) -> bool {
         self.entries.contains_key(name)
     }
@@ -613,10 +647,12 @@ impl Checkpoint {
         Ok(Self { table, ignored })
     }
 
+    /// The safetensors file.
     pub fn path(&self) -> &Path {
         self.table.path()
     }
 
+    /// The checked table.
     pub fn table(&self) -> &TensorTable {
         &self.table
     }
@@ -626,6 +662,7 @@ impl Checkpoint {
         self.table.naming != Naming::Openpi
     }
 
+    /// A `VarBuilder` over the table in `dtype` on `device` (see [`TensorTable::var_builder`]).
     pub fn var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'static> {
         self.table.var_builder(dtype, device)
     }

@@ -9,9 +9,11 @@ pub use crate::preprocess::image::ImageData;
 /// One robot observation, keyed by the model's camera slot names (`base_0_rgb`, ...).
 #[derive(Clone, Debug, Default)]
 pub struct Observation {
+    /// One image per camera slot sent; slots absent here are absent cameras.
     pub images: BTreeMap<String, ImageData>,
     /// Unnormalised robot state (may be empty for models that take no state).
     pub state: Vec<f32>,
+    /// The task text (must not be empty or whitespace only).
     pub prompt: String,
 }
 
@@ -34,6 +36,7 @@ pub struct InferParams {
     pub head: Option<String>,
     /// Euler steps for the flow head; `None` means the head's default.
     pub flow_steps: Option<u32>,
+    /// Where the chunk's initial noise comes from.
     pub noise: NoiseSource,
 }
 
@@ -42,43 +45,56 @@ pub struct InferParams {
 pub struct InferResult {
     /// Unnormalised, trimmed actions, row-major `[horizon, action_dim]`.
     pub actions: Vec<f32>,
+    /// Rows of `actions` (the chunk length).
     pub horizon: usize,
+    /// Values per row (the robot's action width after trimming).
     pub action_dim: usize,
+    /// The head that produced the actions.
     pub head: String,
     /// Requests that shared this backbone pass.
     pub batch_size: usize,
-    /// Wall time of the shared backbone pass and of this request's head pass, seconds.
+    /// Wall time of the shared backbone pass, seconds.
     pub backbone_s: f64,
+    /// Wall time of this request's head pass, seconds.
     pub head_s: f64,
 }
 
 /// Error classes, mapped by transports onto gRPC / HTTP codes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ErrorCode {
+    /// The request is malformed for this model (gRPC `INVALID_ARGUMENT`, HTTP 400).
     InvalidArgument,
+    /// The request names something the model lacks, such as a head (`NOT_FOUND`, 404).
     NotFound,
+    /// The engine failed on a valid request (`INTERNAL`, 500).
     Internal,
 }
 
+/// A failed request: its class and a message for the client.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct EngineError {
+    /// The class, which decides the transport's status code.
     pub code: ErrorCode,
+    /// What went wrong, naming the field at fault.
     pub message: String,
 }
 
 impl EngineError {
+    /// An [`ErrorCode::InvalidArgument`] error.
     pub fn invalid(message: impl Into<String>) -> Self {
         Self {
             code: ErrorCode::InvalidArgument,
             message: message.into(),
         }
     }
+    /// An [`ErrorCode::NotFound`] error.
     pub fn not_found(message: impl Into<String>) -> Self {
         Self {
             code: ErrorCode::NotFound,
             message: message.into(),
         }
     }
+    /// An [`ErrorCode::Internal`] error.
     pub fn internal(message: impl Into<String>) -> Self {
         Self {
             code: ErrorCode::Internal,
@@ -98,8 +114,11 @@ impl std::error::Error for EngineError {}
 /// A head as the metadata describes it.
 #[derive(Clone, Debug, Default)]
 pub struct HeadInfo {
+    /// The name requests select it by (`cimle`, `flow`).
     pub name: String,
+    /// Steps run when a request names none (1 for a one-pass head).
     pub default_steps: u32,
+    /// Most steps a request may ask for (1: `flow_steps` is refused).
     pub max_steps: u32,
     /// How the action is read: `direct` or `residual` (cimle), `euler` (flow).
     pub output: String,
@@ -108,22 +127,31 @@ pub struct HeadInfo {
 /// What the loaded model expects.
 #[derive(Clone, Debug, Default)]
 pub struct ModelMetadata {
+    /// The checkpoint's model id.
     pub model_id: String,
+    /// Every head served, in the engine's order.
     pub heads: Vec<HeadInfo>,
+    /// The head used when a request names none.
     pub default_head: String,
     /// Action width after trimming to the robot, and the chunk length.
     pub action_dim: usize,
+    /// The action chunk length (rows per chunk).
     pub horizon: usize,
     /// The model's padded action width (the shape of explicit noise is `horizon x model_action_dim`).
     pub model_action_dim: usize,
     /// Camera slot names in order, and the ones that must be present.
     pub cameras: Vec<String>,
+    /// The camera slots a request must fill (the robot preset's cameras).
     pub required_cameras: Vec<String>,
+    /// Height in pixels images are resized (with padding) to for the vision tower.
     pub image_height: usize,
+    /// Width in pixels images are resized (with padding) to.
     pub image_width: usize,
     /// Expected state length (0: no state).
     pub state_dim: usize,
+    /// The prompt's token budget, BOS included.
     pub max_prompt_tokens: usize,
+    /// The largest `max_steps` over the heads.
     pub max_flow_steps: u32,
     /// Robot preset of the checkpoint ("droid", "libero", "generic", "point2d", "lerobot").
     pub robot: String,
