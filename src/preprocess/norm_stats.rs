@@ -25,9 +25,9 @@ use super::error::PreprocessError;
 /// One feature's statistics. openpi always has mean and std and may lack the quantiles.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Stats {
-    /// Per-dimension mean; pi0.5's quantile transforms do not use it.
+    /// Per-dimension mean (openpi's files require it; the quantile transforms do not use it).
     pub mean: Option<Vec<f32>>,
-    /// Per-dimension standard deviation; pi0.5's quantile transforms do not use it.
+    /// Per-dimension standard deviation (required and unused likewise).
     pub std: Option<Vec<f32>>,
     /// Per-dimension 1st percentile, the value normalised to -1.
     pub q01: Option<Vec<f32>>,

@@ -46,9 +46,9 @@ pub struct Preprocessor {
 }
 
 impl Preprocessor {
-    /// Preprocessing with these sizes, prompt layout and tokenizer; without `stats` the state
-    /// cannot go into the prompt and actions stay in the model's normalised space. `eps` is the
-    /// quantile range rule of whoever wrote the stats.
+    /// Preprocessing with these sizes, prompt layout and tokenizer. Without `stats`, a prompt
+    /// that carries the state and [`Self::encode_actions`] are errors, and decoded actions stay
+    /// in the model's normalised space. `eps` is the range rule of whoever wrote the stats.
     pub fn new(
         shape: ModelShape,
         layout: PromptLayout,

@@ -66,7 +66,7 @@ pub const DROID: ObsKeys = ObsKeys {
     ],
     state: &["observation/joint_position", "observation/gripper_position"],
 };
-/// LIBERO's keys: the agent-view and wrist cameras, and one state array.
+/// LIBERO's keys: the third-person and wrist cameras, and one state array.
 pub const LIBERO: ObsKeys = ObsKeys {
     name: "libero",
     cameras: &[

@@ -78,7 +78,7 @@ pub struct TrainArgs {
     /// IMLE-VLA authors' convention) or `residual` (`z - v(z, 1)`). Recorded in head.safetensors.
     #[arg(long, value_enum, default_value = "direct")]
     pub output: OutputArg,
-    /// Seed of the batch and noise draws (the same seed and flags repeat a run).
+    /// Seed of the batch and noise draws (each step's draws depend on the seed and step only).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Save every N steps (0: only at the end).
@@ -219,10 +219,10 @@ pub enum MiniTaskCommand {
     /// Render the miniature's camera view with the robot at (X, Y) to a PNG (e.g. for a request
     /// to the built-in model).
     Render {
-        /// The robot's x in the unit square.
+        /// The robot's x (the scene spans 0 to 1).
         #[arg(allow_negative_numbers = true)]
         x: f32,
-        /// The robot's y in the unit square.
+        /// The robot's y (the scene spans 0 to 1, the goal at the top).
         #[arg(allow_negative_numbers = true)]
         y: f32,
         /// The PNG file to write.
