@@ -19,6 +19,7 @@ pub struct RotaryTable {
 }
 
 impl RotaryTable {
+    /// Tables for positions `0..max_positions` of heads `head_dim` wide, base `theta`.
     pub fn new(head_dim: usize, theta: f64, max_positions: usize, device: &Device) -> Result<Self> {
         let half = head_dim / 2;
         let theta = theta as f32;
@@ -41,6 +42,7 @@ impl RotaryTable {
         })
     }
 
+    /// Positions the tables cover.
     pub fn max_positions(&self) -> usize {
         self.max_positions
     }
@@ -112,6 +114,7 @@ pub fn split_heads(x: &Tensor, heads: usize, head_dim: usize) -> Result<Tensor> 
 
 /// Additive attention bias.
 pub enum Bias<'a> {
+    /// No bias: every key visible (SigLIP).
     None,
     /// Key padding, `[B, 1, 1, S]`: 0 for a valid key, `MASKED_LOGIT` otherwise.
     Keys(&'a Tensor),
@@ -146,13 +149,16 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: Bias, scale: f64) -> 
 /// Keys and values of one layer over the prefix, after RoPE: `[B, Hkv, P, hd]` each.
 #[derive(Clone, Debug)]
 pub struct LayerKv {
+    /// Keys after RoPE.
     pub k: Tensor,
+    /// Values.
     pub v: Tensor,
 }
 
 /// The prefix's per-layer K/V, computed once per observation and only ever read afterwards.
 #[derive(Clone, Debug)]
 pub struct PrefixCache {
+    /// One entry per VLM layer.
     pub layers: Vec<LayerKv>,
     /// `[B, 1, 1, P]` key-padding bias (rows are padded only to the longest valid prefix).
     pub key_bias: Tensor,
@@ -161,10 +167,12 @@ pub struct PrefixCache {
 }
 
 impl PrefixCache {
+    /// Observations in the cache.
     pub fn batch_size(&self) -> usize {
         self.valid_len.len()
     }
 
+    /// Prefix positions per row, padding included.
     pub fn padded_len(&self) -> usize {
         self.key_bias.dim(3).unwrap_or(0)
     }

@@ -5,23 +5,36 @@ use serde::{Deserialize, Serialize};
 /// One Gemma stack (the VLM or the action expert).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct GemmaConfig {
+    /// Hidden width of the residual stream.
     pub width: usize,
+    /// Decoder layers.
     pub depth: usize,
+    /// Inner width of the gated MLP.
     pub mlp_dim: usize,
+    /// Query heads.
     pub num_heads: usize,
+    /// Key/value heads (grouped-query attention; 1 in pi0.5).
     pub num_kv_heads: usize,
+    /// Width of one attention head.
     pub head_dim: usize,
 }
 
 /// The SigLIP vision tower.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SiglipConfig {
+    /// Width of the token stream.
     pub hidden_size: usize,
+    /// Inner width of the MLP.
     pub intermediate_size: usize,
+    /// Encoder layers.
     pub num_hidden_layers: usize,
+    /// Attention heads (`hidden_size / heads` each).
     pub num_attention_heads: usize,
+    /// Side of one square patch, pixels (14).
     pub patch_size: usize,
+    /// Side of the square input image, pixels (224).
     pub image_size: usize,
+    /// LayerNorm epsilon (1e-6).
     #[serde(default = "default_ln_eps")]
     pub layer_norm_eps: f64,
 }
@@ -45,20 +58,28 @@ fn default_max_period() -> f64 {
 /// The whole two-expert model.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Pi05Config {
+    /// The PaliGemma language model (Gemma 2B in pi0.5).
     pub vlm: GemmaConfig,
+    /// The action expert (Gemma 300M in pi0.5).
     pub expert: GemmaConfig,
+    /// The SigLIP vision tower (So400m/14 in pi0.5).
     pub vision: SiglipConfig,
+    /// Token vocabulary of the tokenizer and the embedding table.
     pub vocab_size: usize,
     /// Padded action width (32 for pi0.5).
     pub action_dim: usize,
     /// Action chunk length H.
     pub action_horizon: usize,
+    /// Shortest period of the sinusoidal flow-time embedding.
     #[serde(default = "default_min_period")]
     pub min_period: f64,
+    /// Longest period of the sinusoidal flow-time embedding.
     #[serde(default = "default_max_period")]
     pub max_period: f64,
+    /// RMSNorm epsilon of both Gemma stacks.
     #[serde(default = "default_rms_eps")]
     pub rms_norm_eps: f64,
+    /// RoPE base frequency.
     #[serde(default = "default_rope_theta")]
     pub rope_theta: f64,
 }
@@ -69,6 +90,7 @@ impl SiglipConfig {
         let side = self.image_size / self.patch_size;
         side * side
     }
+    /// Width of one attention head.
     pub fn head_dim(&self) -> usize {
         self.hidden_size / self.num_attention_heads
     }

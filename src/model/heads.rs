@@ -9,12 +9,16 @@ use serde::{Deserialize, Serialize};
 
 use super::pi05::{ActionExpert, SuffixContext, TimeConditioning};
 
+/// An action head over the shared prefix: its name, step limits, expert, output rule, and
+/// `sample`, one action chunk per prefix row from the given noise.
 pub trait ActionHead: Send + Sync {
+    /// The head's name in requests and metadata (`cimle`, `flow`).
     fn name(&self) -> &str;
     /// Steps used when a request names none.
     fn default_steps(&self) -> u32;
     /// Largest number of steps a request may ask for.
     fn max_steps(&self) -> u32;
+    /// The action expert it runs.
     fn expert(&self) -> &ActionExpert;
     /// How the action is read (`direct`, `residual` or `euler`), for the metadata.
     fn output(&self) -> &'static str;
@@ -52,6 +56,7 @@ pub struct FlowHead {
 const EXTRA_SCHEDULES: usize = 4;
 
 impl FlowHead {
+    /// A flow head integrating `default_steps` Euler steps unless a request asks for up to `max_steps`.
     pub fn new(
         name: &str,
         expert: ActionExpert,
@@ -173,6 +178,7 @@ impl CimleOutput {
         }
     }
 
+    /// The config / metadata spelling (`direct`, `residual`).
     pub fn as_str(self) -> &'static str {
         match self {
             CimleOutput::Direct => "direct",
@@ -191,6 +197,7 @@ pub struct CimleHead {
 }
 
 impl CimleHead {
+    /// A cIMLE head over `expert`, reading its action by `output`; conditions on t = 1 once here.
     pub fn new(name: &str, expert: ActionExpert, output: CimleOutput) -> Result<Self> {
         let cond = expert.condition(&[1.0])?;
         Ok(Self {
@@ -201,6 +208,7 @@ impl CimleHead {
         })
     }
 
+    /// How the action is read from the expert's output.
     pub fn output_mode(&self) -> CimleOutput {
         self.output
     }

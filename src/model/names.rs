@@ -7,11 +7,17 @@
 
 use super::config::Pi05Config;
 
+/// Prefix of the PaliGemma VLM's tensors (vision tower, projector, language model).
 pub const PALIGEMMA: &str = "paligemma_with_expert.paligemma.model";
+/// Prefix of the action expert's Gemma tensors.
 pub const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
+/// The token embedding (tied with `LM_HEAD`; either may be the one stored).
 pub const EMBED: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+/// The VLM's output projection, which holds the tied token embedding in some files.
 pub const LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+/// The expert's unused output projection (present in some files, never read).
 pub const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+/// What LeRobot puts in front of every name.
 pub const LEROBOT_PREFIX: &str = "model.";
 
 /// Which part of the model a tensor belongs to.

@@ -150,6 +150,7 @@ pub enum Transport {
 }
 
 impl Transport {
+    /// The `transport` label value.
     pub fn as_str(self) -> &'static str {
         match self {
             Transport::Grpc => "grpc",

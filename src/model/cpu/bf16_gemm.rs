@@ -131,6 +131,7 @@ impl Bf16Weight {
         })
     }
 
+    /// Which kernel runs this weight's products (AMX tiles or the widened-f32 fallback).
     pub fn backend(&self) -> Bf16Backend {
         match &*self.inner {
             #[cfg(target_arch = "x86_64")]

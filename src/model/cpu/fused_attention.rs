@@ -23,9 +23,13 @@ const TASK_MACS: usize = 256 * 1024;
 /// key row `r / rows_per_key_row`, and of it only the first `valid[r / rows_per_key_row]` keys
 /// (all `S` when `valid` is `None`).
 pub struct KeySet<'a> {
+    /// Keys, `[Bk, Hkv, S, hd]`.
     pub k: &'a Tensor,
+    /// Values, `[Bk, Hkv, S, hd]`.
     pub v: &'a Tensor,
+    /// Valid keys per key row (a prefix of each row); `None`: all `S`.
     pub valid: Option<&'a [usize]>,
+    /// Query rows that share one key row.
     pub rows_per_key_row: usize,
 }
 
