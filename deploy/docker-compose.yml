@@ -23,6 +23,7 @@ x-server-env: &server-env
   IMLE_VLA_ROBOT:                 # droid | libero | generic (overrides the checkpoint's)
   IMLE_VLA_TOKENIZER:             # tokenizer.json or paligemma_tokenizer.model (LeRobot/openpi folders ship none)
   IMLE_VLA_CPU:                   # true: run on the CPU even in the CUDA image
+  IMLE_VLA_DTYPE:                 # f32 | bf16 (default: bf16 on CPUs with AMX and on CUDA, else f32)
   IMLE_VLA_PREFIX_GROUP_TOKENS:
   IMLE_VLA_HOST: ${IMLE_VLA_HOST:-0.0.0.0}
   # Container ports; the host side is IMLE_VLA_*_HOST_PORT below.

@@ -28,6 +28,7 @@ mapping=(
   "IMLE_VLA_ROBOT --robot"
   "IMLE_VLA_TOKENIZER --tokenizer"
   "IMLE_VLA_CPU --cpu switch"
+  "IMLE_VLA_DTYPE --dtype"
   "IMLE_VLA_PREFIX_GROUP_TOKENS --prefix-group-tokens"
   "IMLE_VLA_HOST --host"
   "IMLE_VLA_GRPC_PORT --grpc-port"

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The prepared GPU check (issue 15): on a machine with an NVIDIA GPU, runs the fixture parity tests
-# on the GPU, then the engine benchmark at full size (pi05_droid, batch 1 and 8) and the server
-# under 8 robots, writing everything to one results file.
+# on the GPU, then the engine benchmark at full size (pi05_droid, batch 1 and 8, in bf16, and f32
+# against bf16 at batch 1) and the server under 8 robots, writing everything to one results file.
 #
 # The GPU machines have no Rust toolchain and no internet, so everything is built here first and
 # carried there (the device tool carries at most 64 MiB):
@@ -131,9 +131,13 @@ run() {
   step "parity tests on ${IMLE_VLA_TEST_DEVICE}"
   run "${parity[@]}"
   for b in 1 8; do
-    step "engine, config $full, batch $b"
-    run "$bin" bench --config "$full" --batch "$b" --iters "$iters" --warmup 2
+    step "engine, config $full, batch $b, bf16"
+    run "$bin" bench --config "$full" --batch "$b" --iters "$iters" --warmup 2 --dtype bf16
   done
+  # f32 against bf16 in one run, alternating (on the GPU bf16 is every tensor; on the CPU of the
+  # dry run it is the bf16 dense-layer path, AMX where the CPU has it).
+  step "engine, config $full, batch 1, f32 vs bf16"
+  run "$bin" bench --config "$full" --batch 1 --iters "$iters" --warmup 2 --dtype f32,bf16
   step "server, $serve_model, robots $robots"
   # shellcheck disable=SC2086 # $compare is one flag or none
   run "$bin" bench-serve --model "$serve_model" --robots "$robots" --seconds "$seconds" \

@@ -86,6 +86,11 @@ pub enum Command {
         cameras: usize,
         #[arg(long, default_value_t = 40)]
         tokens: usize,
+        /// Compute dtypes to measure, e.g. `f32,bf16`: each gets its own report, and with two
+        /// the pair is also timed alternately and their ratio printed [default: the machine's
+        /// default, as `serve`].
+        #[arg(long, value_delimiter = ',')]
+        dtype: Vec<imle_vla::model::DenseDtype>,
     },
 }
 
@@ -114,6 +119,10 @@ pub struct CheckpointFlags {
     /// Tokenizer to use instead of the checkpoint's: `tokenizer.json` or SentencePiece `.model`.
     #[arg(long)]
     pub tokenizer: Option<PathBuf>,
+    /// Compute dtype: f32, or bf16 (bf16 dense layers, f32 elsewhere) [default: bf16 on CPUs
+    /// with AMX and on CUDA, else f32].
+    #[arg(long)]
+    pub dtype: Option<imle_vla::model::DenseDtype>,
 }
 
 impl CheckpointFlags {
@@ -126,6 +135,7 @@ impl CheckpointFlags {
             state_in_prompt: self.state_in_prompt,
             robot: self.robot,
             tokenizer: self.tokenizer,
+            dtype: self.dtype,
             ..Default::default()
         }
     }
@@ -165,6 +175,11 @@ pub struct ServeArgs {
     /// Run on the CPU even in a CUDA build.
     #[arg(long, env = "IMLE_VLA_CPU")]
     pub cpu: bool,
+    /// Compute dtype: f32, or bf16 (the big dense layers' weights in bf16 and their inputs
+    /// rounded to bf16, f32 accumulation; norms, softmax, attention and the action projections in
+    /// f32) [default: bf16 on CPUs with AMX and on CUDA, else f32; the start-up log says which].
+    #[arg(long, env = "IMLE_VLA_DTYPE")]
+    pub dtype: Option<imle_vla::model::DenseDtype>,
     /// Most valid prefix positions per backbone pass; bigger batches run their prefix in
     /// several passes (0: always one) [default: one pass].
     #[arg(long, env = "IMLE_VLA_PREFIX_GROUP_TOKENS")]
@@ -279,6 +294,7 @@ pub struct FileConfig {
     pub robot: Option<String>,
     pub tokenizer: Option<PathBuf>,
     pub cpu: Option<bool>,
+    pub dtype: Option<String>,
     pub host: Option<IpAddr>,
     pub grpc_port: Option<u16>,
     pub http_port: Option<u16>,
@@ -461,6 +477,12 @@ impl ServeArgs {
                 robot: self.robot.or(file.robot),
                 tokenizer: self.tokenizer.or(file.tokenizer),
                 force_cpu: self.cpu || file.cpu.unwrap_or(false),
+                dtype: self
+                    .dtype
+                    .map(Ok)
+                    .or(file.dtype.map(|s| s.parse()))
+                    .transpose()
+                    .map_err(anyhow::Error::msg)?,
                 prefix_group_tokens: self.prefix_group_tokens.or(file.prefix_group_tokens),
             },
             config,

@@ -48,6 +48,7 @@ async fn load_engine(dir: PathBuf, opts: EngineOptions) -> anyhow::Result<Arc<En
     .await??;
     tracing::info!(
         model = %engine.metadata().model_id,
+        dtype = %engine.precision().name(),
         seconds = t0.elapsed().as_secs_f64(),
         "checkpoint loaded"
     );
@@ -302,6 +303,7 @@ fn main() -> anyhow::Result<()> {
                 warmup,
                 cameras,
                 tokens,
+                dtype,
             } => imle_vla::bench::run(
                 &config,
                 &imle_vla::bench::BenchOptions {
@@ -310,6 +312,7 @@ fn main() -> anyhow::Result<()> {
                     warmup,
                     cameras,
                     tokens,
+                    dtypes: dtype,
                 },
             ),
         }

@@ -6,11 +6,17 @@ use imle_vla::engine::{
     Engine, EngineOptions, ErrorCode, ImageData, InferParams, NoiseSource, Observation,
     ValidationKind,
 };
+use imle_vla::model::DenseDtype;
 
 fn engine() -> (tempfile::TempDir, Engine) {
     let dir = tempfile::tempdir().unwrap();
     write_demo_checkpoint(dir.path()).unwrap();
-    let e = Engine::load(dir.path(), EngineOptions::default()).unwrap();
+    // f32 pinned: the batch-independence bound below is the f32 path's.
+    let opts = EngineOptions {
+        dtype: Some(DenseDtype::F32),
+        ..Default::default()
+    };
+    let e = Engine::load(dir.path(), opts).unwrap();
     (dir, e)
 }
 

@@ -73,6 +73,8 @@ fn builtin_engine(dir: &Path) -> Arc<Engine> {
             dir,
             EngineOptions {
                 force_cpu: true,
+                // Replay's default tolerance is the f32 path's batch-independence bound.
+                dtype: Some(imle_vla::model::DenseDtype::F32),
                 ..Default::default()
             },
         )

@@ -26,7 +26,12 @@ use tonic::Code;
 fn demo_engine() -> (tempfile::TempDir, Arc<Engine>) {
     let dir = tempfile::tempdir().unwrap();
     demo::write_demo_checkpoint(dir.path()).unwrap();
-    let e = Engine::load(dir.path(), EngineOptions::default()).unwrap();
+    // f32 pinned: the batch-independence bound the tests use is the f32 path's.
+    let opts = EngineOptions {
+        dtype: Some(imle_vla::model::DenseDtype::F32),
+        ..Default::default()
+    };
+    let e = Engine::load(dir.path(), opts).unwrap();
     (dir, Arc::new(e))
 }
 

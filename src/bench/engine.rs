@@ -4,6 +4,10 @@
 //! Inputs are tensors already at the model's resolution in [-1, 1] (decoding and resizing are
 //! excluded, as in `shared/reference/bench-configs.md`). For `small-droid`: exterior and wrist
 //! cameras present, the third slot empty (never computed), 40 valid prompt tokens of 200.
+//!
+//! Each compute dtype asked for (`--dtype f32,bf16`) gets its own report, with the achieved
+//! GFLOP/s of each part against a matmul probe of that dtype's own kernel; two dtypes are also
+//! timed against each other, alternating ([`super::dtype_pair`]).
 
 use std::path::Path;
 use std::time::Instant;
@@ -15,10 +19,11 @@ use candle_nn::VarBuilder;
 use super::stats::median_p99;
 use crate::checkpoint::Checkpoint;
 use crate::engine::demo::random_weights;
-use crate::engine::CheckpointConfig;
+use crate::engine::{CheckpointConfig, Precision};
+use crate::model::cpu::bf16_gemm::{Bf16Backend, Bf16Weight};
 use crate::model::{
-    ActionExpert, ActionHead, AttentionKernel, CimleHead, CimleOutput, FlowHead, Pi05Backbone,
-    Pi05Config, PrefixInputs,
+    ActionExpert, ActionHead, AttentionKernel, CimleHead, CimleOutput, DenseDtype, FlowHead,
+    Pi05Backbone, Pi05Config, PrefixInputs,
 };
 
 /// Valid prefix positions per pass that `imle-vla bench` compares one pass against. Passes of
@@ -35,6 +40,8 @@ pub struct BenchOptions {
     /// Present cameras per observation and valid prompt tokens (small-droid: 2 and 40).
     pub cameras: usize,
     pub tokens: usize,
+    /// Compute dtypes, one report each (at most two); empty: the machine's default.
+    pub dtypes: Vec<DenseDtype>,
 }
 
 impl Default for BenchOptions {
@@ -45,23 +52,21 @@ impl Default for BenchOptions {
             warmup: 2,
             cameras: 2,
             tokens: 40,
+            dtypes: Vec::new(),
         }
     }
 }
 
-struct BenchModel {
-    name: String,
-    backbone: Pi05Backbone,
-    flow: FlowHead,
-    cimle: CimleHead,
+pub(super) struct BenchModel {
+    pub name: String,
+    pub precision: Precision,
+    pub backbone: Pi05Backbone,
+    pub flow: FlowHead,
+    pub cimle: CimleHead,
 }
 
-fn load_model(config: &str) -> Result<BenchModel> {
-    let (dev, dtype) = if cfg!(feature = "cuda") {
-        (Device::new_cuda(0)?, DType::BF16)
-    } else {
-        (Device::Cpu, DType::F32)
-    };
+fn load_model(config: &str, precision: Precision) -> Result<BenchModel> {
+    let (dev, dtype, dense) = (precision.device.clone(), precision.dtype, precision.dense);
     let path = Path::new(config);
     let (backbone, e1, e2, cimle_output) = if path.is_dir() {
         let ck = CheckpointConfig::load(path)?;
@@ -75,13 +80,13 @@ fn load_model(config: &str) -> Result<BenchModel> {
         let e2 = match &cimle.weights {
             Some(f) => {
                 Checkpoint::open(&path.join(f), &cfg, Some(crate::model::names::Part::Head))?
-                    .expert(&cfg, dtype, &dev)?
+                    .expert_as(&cfg, dtype, dense, &dev)?
             }
-            None => file.expert(&cfg, dtype, &dev)?,
+            None => file.expert_as(&cfg, dtype, dense, &dev)?,
         };
         (
-            file.backbone(&cfg, dtype, &dev)?,
-            file.expert(&cfg, dtype, &dev)?,
+            file.backbone_as(&cfg, dtype, dense, &dev)?,
+            file.expert_as(&cfg, dtype, dense, &dev)?,
             e2,
             cimle.output,
         )
@@ -96,21 +101,22 @@ fn load_model(config: &str) -> Result<BenchModel> {
         let vb = VarBuilder::from_tensors(random_weights(&cfg, 0)?, dtype, &dev);
         let vb_cimle = VarBuilder::from_tensors(random_weights(&cfg, 1)?, dtype, &dev);
         (
-            Pi05Backbone::new(&cfg, vb.clone())?,
-            ActionExpert::new(&cfg, vb)?,
-            ActionExpert::new(&cfg, vb_cimle)?,
+            Pi05Backbone::new_as(&cfg, dense, vb.clone())?,
+            ActionExpert::new_as(&cfg, dense, vb)?,
+            ActionExpert::new_as(&cfg, dense, vb_cimle)?,
             CimleOutput::Direct,
         )
     };
     Ok(BenchModel {
         name: config.to_string(),
+        precision,
         backbone,
         flow: FlowHead::new("flow", e1, 10, 50)?,
         cimle: CimleHead::new("cimle", e2, cimle_output)?,
     })
 }
 
-fn time<F: FnMut() -> Result<()>>(opts: &BenchOptions, mut f: F) -> Result<(f64, f64)> {
+pub(super) fn time<F: FnMut() -> Result<()>>(opts: &BenchOptions, mut f: F) -> Result<(f64, f64)> {
     for _ in 0..opts.warmup {
         f()?;
     }
@@ -125,7 +131,11 @@ fn time<F: FnMut() -> Result<()>>(opts: &BenchOptions, mut f: F) -> Result<(f64,
 
 /// Like `time` for two closures, alternating them every iteration so neither gets the warmer
 /// caches or the quieter moment of a shared machine.
-fn time_pair<F, G>(opts: &BenchOptions, mut f: F, mut g: G) -> Result<((f64, f64), (f64, f64))>
+pub(super) fn time_pair<F, G>(
+    opts: &BenchOptions,
+    mut f: F,
+    mut g: G,
+) -> Result<((f64, f64), (f64, f64))>
 where
     F: FnMut() -> Result<()>,
     G: FnMut() -> Result<()>,
@@ -196,63 +206,144 @@ pub mod flops {
     }
 }
 
-/// The machine's own matrix-product speed for `dtype` on `dev`, GFLOP/s: the best of a few
-/// 1024-cube products through the same candle matmul the model uses.
-pub fn matmul_probe(dtype: DType, dev: &Device) -> Result<f64> {
+/// The machine's own matrix-product speed for a precision, GFLOP/s: the best of a few 1024-cube
+/// products through the kernel the model's dense layers use with it (candle's matmul in the
+/// tensor dtype; with bf16 dense layers on the CPU, [`Bf16Weight::matmul_t`], which is the AMX
+/// kernel where the CPU has AMX and the widened f32 fallback elsewhere).
+pub fn matmul_probe(p: &Precision) -> Result<f64> {
     let n = 1024;
-    let a = Tensor::randn(0f32, 1.0, (n, n), dev)?.to_dtype(dtype)?;
-    let b = Tensor::randn(0f32, 1.0, (n, n), dev)?.to_dtype(dtype)?;
-    a.matmul(&b)?; // warm-up: thread pool, page faults
+    let dev = &p.device;
+    let a = Tensor::randn(0f32, 1.0, (n, n), dev)?.to_dtype(p.dtype)?;
+    let b = Tensor::randn(0f32, 1.0, (n, n), dev)?.to_dtype(p.dtype)?;
+    let packed = match (dev.is_cpu(), p.dense) {
+        (true, DenseDtype::Bf16) => Some(Bf16Weight::pack(&b)?),
+        _ => None,
+    };
+    let product = || match &packed {
+        Some(w) => w.matmul_t(&a),
+        None => a.matmul(&b),
+    };
+    product()?; // warm-up: thread pool, page faults
     let mut best = f64::INFINITY;
     for _ in 0..5 {
         let t = Instant::now();
-        let c = a.matmul(&b)?;
+        let c = product()?;
         c.flatten_all()?.get(0)?; // forces the work on lazy devices
         best = best.min(t.elapsed().as_secs_f64());
     }
     Ok(2.0 * (n * n * n) as f64 / best / 1e9)
 }
 
-/// Run the benchmark and print one `key=value` line per figure.
-pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
-    let m = load_model(config)?;
-    let cfg = m.backbone.config().clone();
-    let dev = m.backbone.device().clone();
-    let s = cfg.vision.image_size;
-    let (h, d) = (cfg.action_horizon, cfg.action_dim);
-    println!(
-        "# imle-vla bench config={} device={} cameras={} tokens={} horizon={h} threads={}",
-        m.name,
-        if dev.is_cpu() { "cpu" } else { "cuda" },
-        opts.cameras,
-        opts.tokens,
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    );
-    let peak = matmul_probe(m.backbone.dtype(), &dev)?;
-    println!(
-        "bench probe dtype={:?} matmul_1024_gflops={peak:.1}",
-        m.backbone.dtype()
-    );
-    for &b in &opts.batches {
+/// Which kernel the probe and the dense layers run, for the report.
+fn kernel_name(p: &Precision) -> &'static str {
+    match (p.device.is_cpu(), p.dense) {
+        (false, _) => "candle_cuda",
+        (true, DenseDtype::F32) => "candle_f32",
+        (true, DenseDtype::Bf16) => match Bf16Backend::detect() {
+            Bf16Backend::Amx => "amx_bf16",
+            Bf16Backend::WidenF32 => "bf16_widened_f32_fallback",
+        },
+    }
+}
+
+/// One batch's synthetic inputs at the model's resolution.
+pub(super) struct BatchInputs {
+    images: Tensor,
+    n_img: usize,
+    per_obs: Vec<usize>,
+    tokens: Vec<Vec<u32>>,
+    pub noise: Tensor,
+}
+
+impl BatchInputs {
+    pub fn new(cfg: &Pi05Config, b: usize, opts: &BenchOptions, dev: &Device) -> Result<Self> {
+        let s = cfg.vision.image_size;
         let n_img = b * opts.cameras;
-        let images = ((Tensor::rand(0f32, 1.0, (n_img.max(1), 3, s, s), &dev)? * 2.0)? - 1.0)?;
-        let images = images.narrow(0, 0, n_img.max(1))?;
-        let per_obs = vec![opts.cameras; b];
-        let tokens: Vec<Vec<u32>> = (0..b)
+        let images = ((Tensor::rand(0f32, 1.0, (n_img.max(1), 3, s, s), dev)? * 2.0)? - 1.0)?;
+        let tokens = (0..b)
             .map(|i| {
                 (0..opts.tokens)
                     .map(|j| ((i * 131 + j * 7 + 2) % cfg.vocab_size) as u32)
                     .collect()
             })
             .collect();
-        let inp = PrefixInputs {
-            images: (n_img > 0).then_some(&images),
-            images_per_obs: &per_obs,
-            tokens: &tokens,
-        };
-        let noise = Tensor::randn(0f32, 1.0, (b, h, d), &dev)?.to_dtype(m.backbone.dtype())?;
+        let noise = Tensor::randn(0f32, 1.0, (b, cfg.action_horizon, cfg.action_dim), dev)?;
+        Ok(Self {
+            images,
+            n_img,
+            per_obs: vec![opts.cameras; b],
+            tokens,
+            noise,
+        })
+    }
+
+    pub fn prefix(&self) -> PrefixInputs<'_> {
+        PrefixInputs {
+            images: (self.n_img > 0).then_some(&self.images),
+            images_per_obs: &self.per_obs,
+            tokens: &self.tokens,
+        }
+    }
+}
+
+/// Run the benchmark and print one `key=value` line per figure.
+pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
+    let requested: Vec<Option<DenseDtype>> = match opts.dtypes.as_slice() {
+        [] => vec![None],
+        [a] => vec![Some(*a)],
+        [a, b] if a != b => vec![Some(*a), Some(*b)],
+        _ => anyhow::bail!("--dtype takes one dtype, or two different ones to compare"),
+    };
+    let mut models = Vec::new();
+    for r in requested {
+        models.push(load_model(config, Precision::choose(false, r)?)?);
+    }
+    let dev = models[0].backbone.device().clone();
+    println!(
+        "# imle-vla bench config={} device={} cameras={} tokens={} horizon={} threads={}",
+        config,
+        if dev.is_cpu() { "cpu" } else { "cuda" },
+        opts.cameras,
+        opts.tokens,
+        models[0].backbone.config().action_horizon,
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    );
+    for m in &models {
+        println!("# dtype {}", m.precision.describe());
+    }
+    let mut peaks = Vec::new();
+    for m in &models {
+        let peak = matmul_probe(&m.precision)?;
+        println!(
+            "bench probe dtype={} kernel={} matmul_1024_gflops={peak:.1}",
+            m.precision.name(),
+            kernel_name(&m.precision)
+        );
+        peaks.push(peak);
+    }
+    for (m, &peak) in models.iter().zip(&peaks) {
+        report(m, peak, opts)?;
+    }
+    if let [a, b] = models.as_slice() {
+        super::dtype_pair::compare(a, b, opts)?;
+    }
+    Ok(())
+}
+
+/// Every figure of one model (one dtype), batch by batch.
+fn report(m: &BenchModel, peak: f64, opts: &BenchOptions) -> Result<()> {
+    let cfg = m.backbone.config().clone();
+    let dev = m.backbone.device().clone();
+    let h = cfg.action_horizon;
+    let dt = m.precision.name();
+
+    for &b in &opts.batches {
+        let batch = BatchInputs::new(&cfg, b, opts, &dev)?;
+        let inp = batch.prefix();
+        let (n_img, images) = (batch.n_img, &batch.images);
+        let noise = batch.noise.to_dtype(m.backbone.dtype())?;
 
         // One prefix pass over the batch (the engine's default), against passes of at most
         // `group` valid positions (interleaved, so the two compare fairly).
@@ -303,7 +394,7 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
         )?;
         for (what, fused, ops) in [("backbone", fu_bb, ops_bb), ("expert_step", fu_st, ops_st)] {
             println!(
-                "bench config={} batch={b} attention=fused_vs_candle part={what} fused_ms={:.3} candle_ms={:.3} speedup={:.3}",
+                "bench config={} dtype={dt} batch={b} attention=fused_vs_candle part={what} fused_ms={:.3} candle_ms={:.3} speedup={:.3}",
                 m.name,
                 fused * 1e3,
                 ops * 1e3,
@@ -327,7 +418,7 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             })?;
             head_times.push(med);
             println!(
-                "bench config={} batch={b} head={name} median_ms={:.3} p99_ms={:.3} hz={:.3} actions_per_s={:.1}",
+                "bench config={} dtype={dt} batch={b} head={name} median_ms={:.3} p99_ms={:.3} hz={:.3} actions_per_s={:.1}",
                 m.name,
                 med * 1e3,
                 p99 * 1e3,
@@ -336,21 +427,21 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
             );
         }
         println!(
-            "bench config={} batch={b} head=backbone median_ms={:.3} p99_ms={:.3} hz={:.3}",
+            "bench config={} dtype={dt} batch={b} head=backbone median_ms={:.3} p99_ms={:.3} hz={:.3}",
             m.name,
             bb_med * 1e3,
             bb_p99 * 1e3,
             1.0 / bb_med
         );
         println!(
-            "bench config={} batch={b} head=backbone_grouped{group} median_ms={:.3} p99_ms={:.3} hz={:.3}",
+            "bench config={} dtype={dt} batch={b} head=backbone_grouped{group} median_ms={:.3} p99_ms={:.3} hz={:.3}",
             m.name,
             gr_med * 1e3,
             gr_p99 * 1e3,
             1.0 / gr_med
         );
         println!(
-            "bench config={} batch={b} head=expert_step median_ms={:.3}",
+            "bench config={} dtype={dt} batch={b} head=expert_step median_ms={:.3}",
             m.name,
             step_med * 1e3
         );
@@ -378,7 +469,7 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
         ] {
             let gflops = work / secs / 1e9;
             println!(
-                "bench config={} batch={b} part={part} gflop={:.3} median_ms={:.3} gflops={gflops:.1} fraction_of_peak={:.3}",
+                "bench config={} dtype={dt} batch={b} part={part} gflop={:.3} median_ms={:.3} gflops={gflops:.1} peak_gflops={peak:.1} fraction_of_peak={:.3}",
                 m.name,
                 work / 1e9,
                 secs * 1e3,
@@ -388,7 +479,7 @@ pub fn run(config: &str, opts: &BenchOptions) -> Result<()> {
         let ratio = head_times[0] / head_times[1];
         let bound = (bb_med + 10.0 * step_med) / (bb_med + step_med);
         println!(
-            "bench config={} batch={b} cimle_over_flow10_hz={:.3} bound={:.3} ratio_over_bound={:.3}",
+            "bench config={} dtype={dt} batch={b} cimle_over_flow10_hz={:.3} bound={:.3} ratio_over_bound={:.3}",
             m.name,
             ratio,
             bound,

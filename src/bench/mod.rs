@@ -2,6 +2,7 @@
 //! suite (`bench-serve`) and its load generator (also `soak`), a fixed-cost model to measure the
 //! server alone, and the one percentile rule they all report with.
 
+mod dtype_pair;
 pub mod engine;
 pub mod fixed_cost;
 pub mod loadgen;

@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::model::names::{self, expected_tensors, Part};
-use crate::model::Pi05Config;
+use crate::model::{DenseDtype, Pi05Config};
 
 /// Which copy of the weights to read from a file that holds both (the IMLE-VLA LeRobot fork
 /// saves the trained model as `model.*` and its EMA as `model_ema.*`).
@@ -630,24 +630,48 @@ impl Checkpoint {
         self.table.var_builder(dtype, device)
     }
 
-    /// The frozen backbone (SigLIP, projector, embedding, VLM) from this file.
+    /// The frozen backbone (SigLIP, projector, embedding, VLM) from this file, every product in
+    /// `dtype`.
     pub fn backbone(
         &self,
         cfg: &Pi05Config,
         dtype: DType,
         device: &Device,
     ) -> candle_core::Result<crate::model::Pi05Backbone> {
-        crate::model::Pi05Backbone::new(cfg, self.var_builder(dtype, device))
+        self.backbone_as(cfg, dtype, DenseDtype::F32, device)
     }
 
-    /// An action expert (with its projections and time MLP) from this file.
+    /// As [`Checkpoint::backbone`], the dense layers running as `dense` says.
+    pub fn backbone_as(
+        &self,
+        cfg: &Pi05Config,
+        dtype: DType,
+        dense: DenseDtype,
+        device: &Device,
+    ) -> candle_core::Result<crate::model::Pi05Backbone> {
+        crate::model::Pi05Backbone::new_as(cfg, dense, self.var_builder(dtype, device))
+    }
+
+    /// An action expert (with its projections and time MLP) from this file, every product in
+    /// `dtype`.
     pub fn expert(
         &self,
         cfg: &Pi05Config,
         dtype: DType,
         device: &Device,
     ) -> candle_core::Result<crate::model::ActionExpert> {
-        crate::model::ActionExpert::new(cfg, self.var_builder(dtype, device))
+        self.expert_as(cfg, dtype, DenseDtype::F32, device)
+    }
+
+    /// As [`Checkpoint::expert`], the Gemma layers' products running as `dense` says.
+    pub fn expert_as(
+        &self,
+        cfg: &Pi05Config,
+        dtype: DType,
+        dense: DenseDtype,
+        device: &Device,
+    ) -> candle_core::Result<crate::model::ActionExpert> {
+        crate::model::ActionExpert::new_as(cfg, dense, self.var_builder(dtype, device))
     }
 }
 

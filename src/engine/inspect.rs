@@ -1,14 +1,14 @@
 //! `imle-vla inspect DIR`: what a checkpoint folder holds and how it would be served, told
 //! without building the model: format, tensor naming, dtypes, main or EMA weights, heads and
-//! their output modes, robot preset, sizes, tokenizer, norm stats, prompt layout, and for
-//! anything missing what it is and how to fix it. `serve` logs the summary part at start-up.
+//! their output modes, robot preset, sizes, the compute dtype, tokenizer, norm stats, prompt
+//! layout, and for anything missing what it is and how to fix it. `serve` logs the summary part at start-up.
 
 use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Result;
 
-use super::{robot_preset, Engine, EngineOptions};
+use super::{robot_preset, Engine, EngineOptions, Precision};
 use crate::checkpoint::{Checkpoint, Detected, PromptStyle, TensorTable};
 use crate::preprocess::norm_stats::NormStats;
 use crate::preprocess::robot::RobotPreset;
@@ -137,6 +137,11 @@ pub fn report(dir: &Path, opts: &EngineOptions) -> Result<String> {
     writeln!(s, "checkpoint {}", dir.display())?;
     for line in summary_lines(&d) {
         writeln!(s, "  {line}")?;
+    }
+    // The dtype serving would compute in here, with the same flags (`--dtype`, `--cpu`).
+    match Precision::choose(opts.force_cpu, opts.dtype) {
+        Ok(p) => writeln!(s, "  dtype: {}", p.describe())?,
+        Err(e) => writeln!(s, "  dtype: cannot tell ({e:#})")?,
     }
     let c = &d.config;
     match c.model.resolve() {

@@ -9,6 +9,7 @@ pub mod demo;
 pub mod echo;
 pub mod inspect;
 mod noise;
+pub mod precision;
 mod types;
 pub mod validation;
 
@@ -16,6 +17,7 @@ pub use crate::checkpoint::{
     CheckpointConfig, CimleHeadConfig, FlowHeadConfig, HeadsConfig, ModelSpec, PromptStyle,
 };
 pub use noise::MAX_ABS_NOISE;
+pub use precision::Precision;
 pub use types::*;
 pub use validation::{ValidationError, ValidationKind};
 
@@ -30,7 +32,8 @@ use crate::checkpoint::{
 };
 use crate::model::names::Part;
 use crate::model::{
-    ActionHead, CimleHead, CimleOutput, FlowHead, Pi05Backbone, Pi05Config, PrefixInputs,
+    ActionHead, CimleHead, CimleOutput, DenseDtype, FlowHead, Pi05Backbone, Pi05Config,
+    PrefixInputs,
 };
 use crate::preprocess::image as img;
 use crate::preprocess::norm_stats::{self, NormStats, QuantileEps};
@@ -63,6 +66,9 @@ pub struct EngineOptions {
     pub tokenizer: Option<PathBuf>,
     /// Run on the CPU even in a CUDA build.
     pub force_cpu: bool,
+    /// `f32` or `bf16` (`--dtype`); `None`: the machine's default ([`Precision::choose`]). A
+    /// caller that compares against f32 numbers names `F32`.
+    pub dtype: Option<DenseDtype>,
     /// Most valid prefix positions per backbone pass (`Pi05Backbone::prefix_grouped`); a batch
     /// with more runs its prefix in several passes. `None` or 0: one pass for the whole batch.
     pub prefix_group_tokens: Option<usize>,
@@ -99,6 +105,7 @@ pub struct Engine {
     robot: RobotPreset,
     metadata: ModelMetadata,
     device: Device,
+    precision: Precision,
     prefix_group_tokens: usize,
 }
 
@@ -110,9 +117,21 @@ pub struct LoadedModel {
     pub heads: Vec<Box<dyn ActionHead>>,
 }
 
-/// Build the backbone and heads of `d` (every file checked and scanned first). This is the one
-/// path from a checkpoint folder to model objects; `Engine::load` and the parity tests use it.
+/// Build the backbone and heads of `d` (every file checked and scanned first), every product in
+/// `dtype`. This and [`load_model_as`] are the one path from a checkpoint folder to model
+/// objects; `Engine::load` and the parity tests use them.
 pub fn load_model(d: &Detected, dtype: DType, device: &Device) -> Result<LoadedModel> {
+    load_model_as(d, dtype, DenseDtype::F32, device)
+}
+
+/// As [`load_model`], the dense layers of the backbone and of every head's expert running as
+/// `dense` says.
+pub fn load_model_as(
+    d: &Detected,
+    dtype: DType,
+    dense: DenseDtype,
+    device: &Device,
+) -> Result<LoadedModel> {
     let (dir, ck) = (&d.dir, &d.config);
     let cfg = ck.model.resolve()?;
     let table = TensorTable::open(&dir.join(&ck.weights), ck.weight_set, ck.lora)?;
@@ -120,16 +139,16 @@ pub fn load_model(d: &Detected, dtype: DType, device: &Device) -> Result<LoadedM
     for name in &main.ignored {
         tracing::debug!(tensor = %name, "unused tensor in checkpoint");
     }
-    let backbone = main.backbone(&cfg, dtype, device)?;
+    let backbone = main.backbone_as(&cfg, dtype, dense, device)?;
 
     // Each head's expert comes from its own file when one is named, else from the main file.
     let expert_from = |file: Option<&str>| -> Result<_> {
         let Some(f) = file else {
-            return Ok(main.expert(&cfg, dtype, device)?);
+            return Ok(main.expert_as(&cfg, dtype, dense, device)?);
         };
         let path = dir.join(f); // an absolute `f` (a flag) replaces `dir`
         let head_ck = Checkpoint::open(&path, &cfg, Some(Part::Head))?;
-        Ok(head_ck.expert(&cfg, dtype, device)?)
+        Ok(head_ck.expert_as(&cfg, dtype, dense, device)?)
     };
     let mut heads: Vec<Box<dyn ActionHead>> = Vec::new();
     if let Some(c) = &ck.heads.cimle {
@@ -214,15 +233,6 @@ fn robot_preset(ck: &CheckpointConfig) -> Result<RobotPreset> {
     Ok(RobotPreset::by_name(&ck.robot)?)
 }
 
-fn device_and_dtype(force_cpu: bool) -> Result<(Device, DType)> {
-    if !force_cpu && cfg!(feature = "cuda") {
-        // bf16 weights and activations on the GPU; norms and softmax still accumulate in f32.
-        let dev = Device::new_cuda(0).context("CUDA build, but no usable GPU (use --cpu)")?;
-        return Ok((dev, DType::BF16));
-    }
-    Ok((Device::Cpu, DType::F32))
-}
-
 impl Engine {
     /// What the folder holds, told from its files as they are (no loading of weights).
     pub fn detect(dir: &Path, opts: &EngineOptions) -> Result<Detected> {
@@ -271,12 +281,14 @@ impl Engine {
         for line in inspect::summary_lines(&detected) {
             tracing::info!(checkpoint = %dir.display(), "{line}");
         }
-        let (device, dtype) = device_and_dtype(opts.force_cpu)?;
+        let precision = Precision::choose(opts.force_cpu, opts.dtype)?;
+        tracing::info!(checkpoint = %dir.display(), "dtype: {}", precision.describe());
+        let device = precision.device.clone();
         let LoadedModel {
             cfg,
             backbone,
             heads,
-        } = load_model(&detected, dtype, &device)?;
+        } = load_model_as(&detected, precision.dtype, precision.dense, &device)?;
         let ck = &detected.config;
         let default_name = ck
             .default_head
@@ -355,6 +367,7 @@ impl Engine {
                 None if ck.weights == "model_ema.safetensors" => "ema".into(),
                 None => "single".into(),
             },
+            dtype: precision.name().to_string(),
         };
         let pre = preprocessor(ck, &cfg, tokenizer, stats, quantile_eps);
         Ok(Engine {
@@ -369,11 +382,17 @@ impl Engine {
                 Some(n) => n,
             },
             device,
+            precision,
         })
     }
 
     pub fn metadata(&self) -> &ModelMetadata {
         &self.metadata
+    }
+
+    /// The device and dtype the model was built in.
+    pub fn precision(&self) -> &Precision {
+        &self.precision
     }
 
     pub fn config(&self) -> &Pi05Config {

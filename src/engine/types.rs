@@ -131,4 +131,6 @@ pub struct ModelMetadata {
     pub checkpoint_format: String,
     /// Which weights are served: `main`, `ema` or `single` (a file with one set).
     pub weights: String,
+    /// The compute dtype, `f32` or `bf16` (`--dtype`, or the machine's default).
+    pub dtype: String,
 }

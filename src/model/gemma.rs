@@ -11,6 +11,7 @@ use candle_nn::VarBuilder;
 
 use super::attention::{apply_rope, split_heads};
 use super::config::GemmaConfig;
+use super::dtype::DenseDtype;
 use super::layers::{AdaRmsNorm, GatedMlp, Linear, Modulation, RmsNorm};
 
 /// Queries `[B, Hq, T, hd]` and keys/values `[B, Hkv, T, hd]` of one layer, RoPE applied.
@@ -47,8 +48,16 @@ pub struct GemmaLayer {
 }
 
 impl GemmaLayer {
-    /// `adaptive`: the action expert's adaRMS (condition width = the expert width).
-    pub fn new(cfg: &GemmaConfig, eps: f64, adaptive: bool, vb: VarBuilder) -> Result<Self> {
+    /// `adaptive`: the action expert's adaRMS (condition width = the expert width). `dense`:
+    /// how the attention projections and the MLP run; the norms (adaRMS's own dense layer
+    /// included, as LeRobot's bf16 mode keeps it) stay in the dtype of `vb`.
+    pub fn new(
+        cfg: &GemmaConfig,
+        eps: f64,
+        adaptive: bool,
+        dense: DenseDtype,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let (w, hd) = (cfg.width, cfg.head_dim);
         let att = vb.pp("self_attn");
         let norms = if adaptive {
@@ -63,11 +72,11 @@ impl GemmaLayer {
             }
         };
         Ok(Self {
-            q: Linear::new(w, cfg.num_heads * hd, false, att.pp("q_proj"))?,
-            k: Linear::new(w, cfg.num_kv_heads * hd, false, att.pp("k_proj"))?,
-            v: Linear::new(w, cfg.num_kv_heads * hd, false, att.pp("v_proj"))?,
-            o: Linear::new(cfg.num_heads * hd, w, false, att.pp("o_proj"))?,
-            mlp: GatedMlp::new(w, cfg.mlp_dim, vb.pp("mlp"))?,
+            q: Linear::new_as(w, cfg.num_heads * hd, false, dense, att.pp("q_proj"))?,
+            k: Linear::new_as(w, cfg.num_kv_heads * hd, false, dense, att.pp("k_proj"))?,
+            v: Linear::new_as(w, cfg.num_kv_heads * hd, false, dense, att.pp("v_proj"))?,
+            o: Linear::new_as(cfg.num_heads * hd, w, false, dense, att.pp("o_proj"))?,
+            mlp: GatedMlp::new(w, cfg.mlp_dim, dense, vb.pp("mlp"))?,
             norms,
             cfg: cfg.clone(),
             eps,

@@ -6,37 +6,106 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
+use super::cpu::bf16_gemm::Bf16Weight;
+use super::dtype::DenseDtype;
+
 /// A dense layer `y = x W^T + b` that folds all leading dimensions into one matrix product.
 ///
 /// candle-nn's `Linear` broadcasts the weight over the batch, which turns one large product into
-/// B small ones; a single `[B*T, in] x [in, out]` product is markedly faster on CPU.
+/// B small ones; a single `[B*T, in] x [in, out]` product is markedly faster on CPU. Its weight
+/// is held as the [`DenseDtype`] it was built with asks: a tensor of the model's dtype, or packed
+/// in bf16 for [`Bf16Weight::matmul_t`] (f32 in and out, the bias added in f32).
 #[derive(Clone, Debug)]
 pub struct Linear {
-    weight: Tensor,
+    weight: Weight,
     bias: Option<Tensor>,
 }
 
+#[derive(Clone, Debug)]
+enum Weight {
+    Tensor(Tensor),
+    Bf16(Bf16Weight),
+}
+
 impl Linear {
+    /// A layer whose product runs in the dtype of `vb` (what training and the f32 path use).
     pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        Self::new_as(in_dim, out_dim, bias, DenseDtype::F32, vb)
+    }
+
+    /// A layer whose product runs as `dense` says ([`DenseDtype::Bf16`] needs the CPU and
+    /// weights that are not training variables).
+    pub fn new_as(
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+        dense: DenseDtype,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let weight = vb.get((out_dim, in_dim), "weight")?;
         let bias = if bias {
             Some(vb.get(out_dim, "bias")?)
         } else {
             None
         };
+        Self::from_parts_as(weight, bias, dense)
+    }
+
+    /// A layer over an `[out, in]` weight already at hand, product in the weight's dtype.
+    pub fn from_parts(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self {
+            weight: Weight::Tensor(weight),
+            bias,
+        }
+    }
+
+    /// As [`Linear::from_parts`], the product running as `dense` says.
+    pub fn from_parts_as(weight: Tensor, bias: Option<Tensor>, dense: DenseDtype) -> Result<Self> {
+        let weight = match dense {
+            DenseDtype::F32 => Weight::Tensor(weight),
+            DenseDtype::Bf16 => {
+                if !weight.device().is_cpu() {
+                    candle_core::bail!(
+                        "bf16 dense layers run on the CPU only (on a GPU the whole model takes \
+                         the tensor dtype instead)"
+                    );
+                }
+                if weight.is_variable() {
+                    candle_core::bail!(
+                        "bf16 dense layers have no backward pass: build trainable layers in f32"
+                    );
+                }
+                Weight::Bf16(Bf16Weight::pack(&weight)?)
+            }
+        };
+        let bias = match (&weight, bias) {
+            (Weight::Bf16(_), Some(b)) => Some(b.to_dtype(DType::F32)?),
+            (_, b) => b,
+        };
         Ok(Self { weight, bias })
     }
 
-    pub fn from_parts(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+    /// The `[out, in]` weight as the product sees it (bf16 values widened to f32 when packed).
+    pub fn weight(&self) -> Result<Tensor> {
+        match &self.weight {
+            Weight::Tensor(w) => Ok(w.clone()),
+            Weight::Bf16(w) => w.to_f32(),
+        }
     }
 
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
+    /// How this layer's product runs.
+    pub fn dense_dtype(&self) -> DenseDtype {
+        match &self.weight {
+            Weight::Tensor(_) => DenseDtype::F32,
+            Weight::Bf16(_) => DenseDtype::Bf16,
+        }
     }
 
     pub fn out_dim(&self) -> usize {
-        self.weight.dim(0).unwrap_or(0)
+        match &self.weight {
+            Weight::Tensor(w) => w.dim(0).unwrap_or(0),
+            Weight::Bf16(w) => w.out_dim(),
+        }
     }
 }
 
@@ -48,12 +117,15 @@ impl Module for Linear {
         };
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
-        let mut y = x2.matmul(&self.weight.t()?)?;
+        let mut y = match &self.weight {
+            Weight::Tensor(w) => x2.matmul(&w.t()?)?,
+            Weight::Bf16(w) => w.matmul_t(&x2)?,
+        };
         if let Some(b) = &self.bias {
             y = y.broadcast_add(b)?;
         }
         let mut out_dims = dims;
-        *out_dims.last_mut().unwrap() = self.weight.dim(0)?;
+        *out_dims.last_mut().unwrap() = self.out_dim();
         y.reshape(out_dims)
     }
 }
@@ -149,11 +221,12 @@ pub struct GatedMlp {
 }
 
 impl GatedMlp {
-    pub fn new(width: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+    /// The three products run as `dense` says.
+    pub fn new(width: usize, hidden: usize, dense: DenseDtype, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            gate: Linear::new(width, hidden, false, vb.pp("gate_proj"))?,
-            up: Linear::new(width, hidden, false, vb.pp("up_proj"))?,
-            down: Linear::new(hidden, width, false, vb.pp("down_proj"))?,
+            gate: Linear::new_as(width, hidden, false, dense, vb.pp("gate_proj"))?,
+            up: Linear::new_as(width, hidden, false, dense, vb.pp("up_proj"))?,
+            down: Linear::new_as(hidden, width, false, dense, vb.pp("down_proj"))?,
         })
     }
 }

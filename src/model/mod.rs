@@ -4,6 +4,7 @@
 pub mod attention;
 pub mod config;
 pub mod cpu;
+pub mod dtype;
 pub mod gemma;
 pub mod heads;
 pub mod layers;
@@ -15,6 +16,7 @@ pub(crate) mod test_support;
 
 pub use attention::AttentionKernel;
 pub use config::{GemmaConfig, Pi05Config, SiglipConfig};
+pub use dtype::DenseDtype;
 pub use heads::{ActionHead, CimleHead, CimleOutput, FlowHead};
 pub use pi05::{
     ActionExpert, PackedPrefix, Pi05Backbone, PrefixInputs, PrefixOutput, SuffixContext,

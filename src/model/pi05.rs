@@ -8,6 +8,7 @@ use super::attention::{
     attention, AttentionKernel, Bias, LayerKv, PrefixCache, RotaryTable, MASKED_LOGIT,
 };
 use super::config::Pi05Config;
+use super::dtype::DenseDtype;
 use super::gemma::{GemmaLayer, LayerModulation};
 use super::layers::{swish, AdaRmsNorm, Linear, Modulation, RmsNorm};
 use super::names;
@@ -110,6 +111,7 @@ pub struct Pi05Backbone {
     rope: RotaryTable,
     device: Device,
     dtype: DType,
+    dense: DenseDtype,
     kernel: AttentionKernel,
 }
 
@@ -120,14 +122,29 @@ impl Pi05Backbone {
         self
     }
 
-    /// `vb` at the checkpoint root (names as in openpi's converted checkpoint).
+    /// `vb` at the checkpoint root (names as in openpi's converted checkpoint); every product
+    /// in the dtype of `vb`.
     pub fn new(cfg: &Pi05Config, vb: VarBuilder) -> Result<Self> {
+        Self::new_as(cfg, DenseDtype::F32, vb)
+    }
+
+    /// As [`Pi05Backbone::new`], the dense layers (SigLIP's, the projector, the VLM's) running
+    /// as `dense` says; with [`DenseDtype::Bf16`] the token embedding table is also held in
+    /// bf16 (its looked-up rows are widened to the dtype of `vb`).
+    pub fn new_as(cfg: &Pi05Config, dense: DenseDtype, vb: VarBuilder) -> Result<Self> {
         let pg = vb.pp(names::PALIGEMMA);
-        let vision = SiglipVision::new(&cfg.vision, cfg.vlm.width, pg.clone())?;
+        let vision = SiglipVision::new(&cfg.vision, cfg.vlm.width, dense, pg.clone())?;
         let lm = pg.pp("language_model");
         let embed = lm.get((cfg.vocab_size, cfg.vlm.width), "embed_tokens.weight")?;
+        let embed = match dense {
+            DenseDtype::Bf16 => embed.to_dtype(DType::BF16)?,
+            DenseDtype::F32 => embed,
+        };
         let layers = (0..cfg.vlm.depth)
-            .map(|i| GemmaLayer::new(&cfg.vlm, cfg.rms_norm_eps, false, lm.pp("layers").pp(i)))
+            .map(|i| {
+                let vb = lm.pp("layers").pp(i);
+                GemmaLayer::new(&cfg.vlm, cfg.rms_norm_eps, false, dense, vb)
+            })
             .collect::<Result<_>>()?;
         let norm = RmsNorm::new(cfg.vlm.width, cfg.rms_norm_eps, lm.pp("norm"))?;
         let rope = RotaryTable::new(
@@ -145,6 +162,7 @@ impl Pi05Backbone {
             rope,
             device: vb.device().clone(),
             dtype: vb.dtype(),
+            dense,
             kernel: AttentionKernel::default(),
         })
     }
@@ -157,8 +175,14 @@ impl Pi05Backbone {
         &self.device
     }
 
+    /// The dtype of the activations and of every tensor but the dense layers' weights.
     pub fn dtype(&self) -> DType {
         self.dtype
+    }
+
+    /// How the dense layers' products run.
+    pub fn dense_dtype(&self) -> DenseDtype {
+        self.dense
     }
 
     pub fn rope(&self) -> &RotaryTable {
@@ -173,7 +197,8 @@ impl Pi05Backbone {
     /// Token embeddings times `sqrt(W)`: `[n, W]`.
     pub fn embed_tokens(&self, ids: &[u32]) -> Result<Tensor> {
         let idx = Tensor::from_slice(ids, ids.len(), &self.device)?;
-        self.embed.index_select(&idx, 0)? * (self.cfg.vlm.width as f64).sqrt()
+        let rows = self.embed.index_select(&idx, 0)?.to_dtype(self.dtype)?;
+        rows * (self.cfg.vlm.width as f64).sqrt()
     }
 
     /// One VLM pass over the packed valid prefix of each observation; keeps each layer's K/V.
@@ -355,6 +380,7 @@ pub struct ActionExpert {
     rope: RotaryTable,
     device: Device,
     dtype: DType,
+    dense: DenseDtype,
     kernel: AttentionKernel,
 }
 
@@ -366,12 +392,20 @@ impl ActionExpert {
     }
 
     /// `vb` at a root holding `paligemma_with_expert.gemma_expert.*`, `action_in_proj`,
-    /// `action_out_proj`, `time_mlp_in`, `time_mlp_out` (the checkpoint or a head file).
+    /// `action_out_proj`, `time_mlp_in`, `time_mlp_out` (the checkpoint or a head file); every
+    /// product in the dtype of `vb`.
     pub fn new(cfg: &Pi05Config, vb: VarBuilder) -> Result<Self> {
+        Self::new_as(cfg, DenseDtype::F32, vb)
+    }
+
+    /// As [`ActionExpert::new`], the Gemma layers' attention projections and MLPs running as
+    /// `dense` says. The adaRMS modulations, the time MLP and the action projections stay in the
+    /// dtype of `vb` (they are small, and LeRobot's bf16 mode keeps them in f32).
+    pub fn new_as(cfg: &Pi05Config, dense: DenseDtype, vb: VarBuilder) -> Result<Self> {
         let e = &cfg.expert;
         let m = vb.pp(names::EXPERT);
         let layers = (0..e.depth)
-            .map(|i| GemmaLayer::new(e, cfg.rms_norm_eps, true, m.pp("layers").pp(i)))
+            .map(|i| GemmaLayer::new(e, cfg.rms_norm_eps, true, dense, m.pp("layers").pp(i)))
             .collect::<Result<_>>()?;
         Ok(Self {
             cfg: cfg.clone(),
@@ -384,12 +418,18 @@ impl ActionExpert {
             rope: RotaryTable::new(e.head_dim, cfg.rope_theta, max_positions(cfg), vb.device())?,
             device: vb.device().clone(),
             dtype: vb.dtype(),
+            dense,
             kernel: AttentionKernel::default(),
         })
     }
 
     pub fn config(&self) -> &Pi05Config {
         &self.cfg
+    }
+
+    /// How the Gemma layers' products run.
+    pub fn dense_dtype(&self) -> DenseDtype {
+        self.dense
     }
 
     /// Sine-cosine embedding of the flow time, computed in f64 and rounded to f32 as the

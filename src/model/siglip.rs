@@ -6,6 +6,7 @@ use candle_nn::{LayerNorm, LayerNormConfig, VarBuilder};
 use super::attention::{attention, split_heads, Bias};
 use super::config::SiglipConfig;
 use super::cpu::kernels::gelu;
+use super::dtype::DenseDtype;
 use super::layers::Linear;
 
 /// LayerNorm that stays differentiable: candle-nn's fused kernel has no backward pass, so when
@@ -41,8 +42,8 @@ struct SiglipLayer {
 }
 
 impl SiglipLayer {
-    fn new(cfg: &SiglipConfig, vb: VarBuilder) -> Result<Self> {
-        let h = cfg.hidden_size;
+    fn new(cfg: &SiglipConfig, dense: DenseDtype, vb: VarBuilder) -> Result<Self> {
+        let (h, inter) = (cfg.hidden_size, cfg.intermediate_size);
         let ln = LayerNormConfig {
             eps: cfg.layer_norm_eps,
             ..Default::default()
@@ -51,12 +52,12 @@ impl SiglipLayer {
         Ok(Self {
             ln1: candle_nn::layer_norm(h, ln, vb.pp("layer_norm1"))?,
             ln2: candle_nn::layer_norm(h, ln, vb.pp("layer_norm2"))?,
-            q: Linear::new(h, h, true, att.pp("q_proj"))?,
-            k: Linear::new(h, h, true, att.pp("k_proj"))?,
-            v: Linear::new(h, h, true, att.pp("v_proj"))?,
-            o: Linear::new(h, h, true, att.pp("out_proj"))?,
-            fc1: Linear::new(h, cfg.intermediate_size, true, vb.pp("mlp").pp("fc1"))?,
-            fc2: Linear::new(cfg.intermediate_size, h, true, vb.pp("mlp").pp("fc2"))?,
+            q: Linear::new_as(h, h, true, dense, att.pp("q_proj"))?,
+            k: Linear::new_as(h, h, true, dense, att.pp("k_proj"))?,
+            v: Linear::new_as(h, h, true, dense, att.pp("v_proj"))?,
+            o: Linear::new_as(h, h, true, dense, att.pp("out_proj"))?,
+            fc1: Linear::new_as(h, inter, true, dense, vb.pp("mlp").pp("fc1"))?,
+            fc2: Linear::new_as(inter, h, true, dense, vb.pp("mlp").pp("fc2"))?,
         })
     }
 
@@ -87,8 +88,16 @@ pub struct SiglipVision {
 }
 
 impl SiglipVision {
-    /// `vb` at `...paligemma.model` (holds `vision_tower` and `multi_modal_projector`).
-    pub fn new(cfg: &SiglipConfig, vlm_width: usize, vb: VarBuilder) -> Result<Self> {
+    /// `vb` at `...paligemma.model` (holds `vision_tower` and `multi_modal_projector`). `dense`:
+    /// how the encoder layers' products and the projector run; the patch and position
+    /// embeddings and the layer norms stay in the dtype of `vb` (LeRobot's bf16 mode keeps them
+    /// in f32 too).
+    pub fn new(
+        cfg: &SiglipConfig,
+        vlm_width: usize,
+        dense: DenseDtype,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let vm = vb.pp("vision_tower").pp("vision_model");
         let emb = vm.pp("embeddings");
         let (h, p) = (cfg.hidden_size, cfg.patch_size);
@@ -99,17 +108,18 @@ impl SiglipVision {
             .pp("position_embedding")
             .get((cfg.num_patches(), h), "weight")?;
         let layers = (0..cfg.num_hidden_layers)
-            .map(|i| SiglipLayer::new(cfg, vm.pp("encoder").pp("layers").pp(i)))
+            .map(|i| SiglipLayer::new(cfg, dense, vm.pp("encoder").pp("layers").pp(i)))
             .collect::<Result<_>>()?;
         let ln = LayerNormConfig {
             eps: cfg.layer_norm_eps,
             ..Default::default()
         };
         let post_ln = candle_nn::layer_norm(h, ln, vm.pp("post_layernorm"))?;
-        let projector = Linear::new(
+        let projector = Linear::new_as(
             h,
             vlm_width,
             true,
+            dense,
             vb.pp("multi_modal_projector").pp("linear"),
         )?;
         Ok(Self {

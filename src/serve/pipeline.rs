@@ -126,6 +126,7 @@ impl<M: PolicyModel> AppState<M> {
             robot: m.robot.clone(),
             checkpoint_format: m.checkpoint_format.clone(),
             weights: m.weights.clone(),
+            dtype: m.dtype.clone(),
         }
     }
 }

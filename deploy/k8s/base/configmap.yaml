@@ -18,6 +18,7 @@ data:
   IMLE_VLA_ROBOT: ""                 # droid | libero | generic (overrides the checkpoint's)
   IMLE_VLA_TOKENIZER: ""             # tokenizer.json or paligemma_tokenizer.model
   IMLE_VLA_CPU: ""                   # "true": run on the CPU even in the CUDA image
+  IMLE_VLA_DTYPE: ""                 # f32 | bf16 (default: bf16 with AMX or CUDA, else f32)
   IMLE_VLA_PREFIX_GROUP_TOKENS: ""
   IMLE_VLA_HOST: 0.0.0.0
   # The container ports below are also named in deployment.yaml (ports, probes): change together.

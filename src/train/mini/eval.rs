@@ -273,6 +273,8 @@ pub fn engine_with(dir: &Path, cimle: Option<&Path>) -> Result<Engine> {
         EngineOptions {
             cimle_weights: cimle.map(Path::to_path_buf),
             force_cpu: true,
+            // The recorded figures were measured in f32, the dtype the heads were trained in.
+            dtype: Some(crate::model::DenseDtype::F32),
             ..Default::default()
         },
     )

@@ -118,7 +118,7 @@ class HeadInfo(_message.Message):
     def __init__(self, name: _Optional[str] = ..., default_steps: _Optional[int] = ..., max_steps: _Optional[int] = ..., output: _Optional[str] = ...) -> None: ...
 
 class Metadata(_message.Message):
-    __slots__ = ("model_id", "heads", "default_head", "action_dim", "horizon", "model_action_dim", "model_horizon", "cameras", "required_cameras", "image_height", "image_width", "state_dim", "max_prompt_tokens", "max_flow_steps", "max_message_bytes", "max_batch_size", "robot", "checkpoint_format", "weights")
+    __slots__ = ("model_id", "heads", "default_head", "action_dim", "horizon", "model_action_dim", "model_horizon", "cameras", "required_cameras", "image_height", "image_width", "state_dim", "max_prompt_tokens", "max_flow_steps", "max_message_bytes", "max_batch_size", "robot", "checkpoint_format", "weights", "dtype")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     HEADS_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_HEAD_FIELD_NUMBER: _ClassVar[int]
@@ -138,6 +138,7 @@ class Metadata(_message.Message):
     ROBOT_FIELD_NUMBER: _ClassVar[int]
     CHECKPOINT_FORMAT_FIELD_NUMBER: _ClassVar[int]
     WEIGHTS_FIELD_NUMBER: _ClassVar[int]
+    DTYPE_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     heads: _containers.RepeatedCompositeFieldContainer[HeadInfo]
     default_head: str
@@ -157,4 +158,5 @@ class Metadata(_message.Message):
     robot: str
     checkpoint_format: str
     weights: str
-    def __init__(self, model_id: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ..., default_head: _Optional[str] = ..., action_dim: _Optional[int] = ..., horizon: _Optional[int] = ..., model_action_dim: _Optional[int] = ..., model_horizon: _Optional[int] = ..., cameras: _Optional[_Iterable[str]] = ..., required_cameras: _Optional[_Iterable[str]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., max_flow_steps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_batch_size: _Optional[int] = ..., robot: _Optional[str] = ..., checkpoint_format: _Optional[str] = ..., weights: _Optional[str] = ...) -> None: ...
+    dtype: str
+    def __init__(self, model_id: _Optional[str] = ..., heads: _Optional[_Iterable[_Union[HeadInfo, _Mapping]]] = ..., default_head: _Optional[str] = ..., action_dim: _Optional[int] = ..., horizon: _Optional[int] = ..., model_action_dim: _Optional[int] = ..., model_horizon: _Optional[int] = ..., cameras: _Optional[_Iterable[str]] = ..., required_cameras: _Optional[_Iterable[str]] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., state_dim: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., max_flow_steps: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., max_batch_size: _Optional[int] = ..., robot: _Optional[str] = ..., checkpoint_format: _Optional[str] = ..., weights: _Optional[str] = ..., dtype: _Optional[str] = ...) -> None: ...
