@@ -448,7 +448,7 @@ fn report(m: &BenchModel, peak: f64, opts: &BenchOptions) -> Result<()> {
         // Achieved speed per part against the probe's peak for this dtype.
         let (vis_med, _) = time(opts, || {
             if n_img > 0 {
-                m.backbone.embed_images(&images)?;
+                m.backbone.embed_images(images)?;
             }
             Ok(())
         })?;
