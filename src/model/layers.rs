@@ -243,3 +243,76 @@ impl Module for GatedMlp {
 pub fn swish(x: &Tensor) -> Result<Tensor> {
     candle_nn::ops::silu(x)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn bf16_round(t: &Tensor) -> Tensor {
+        t.to_dtype(DType::BF16)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap()
+    }
+
+    /// A bf16 layer computes what an f32 layer computes on bf16-rounded input and weight (bias in
+    /// f32), up to f32 summation order, and keeps the leading dimensions.
+    #[test]
+    fn bf16_layer_is_the_f32_product_of_the_rounded_operands() {
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (2, 5, 37), &dev).unwrap();
+        let w = Tensor::randn(0f32, 1.0, (19, 37), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 19, &dev).unwrap();
+        let bf = Linear::from_parts_as(w.clone(), Some(b.clone()), DenseDtype::Bf16).unwrap();
+        assert_eq!(bf.dense_dtype(), DenseDtype::Bf16);
+        assert_eq!(bf.out_dim(), 19);
+        let want = Linear::from_parts(bf16_round(&w), Some(b))
+            .forward(&bf16_round(&x))
+            .unwrap();
+        let got = bf.forward(&x).unwrap();
+        assert_eq!(got.dims(), &[2, 5, 19]);
+        let d = (got - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        // 37 products of bf16 values summed in f32: a few ulps of values of order 10.
+        assert!(d < 1e-4, "{d}");
+        // And it is not the unrounded product: the rounding happens.
+        let no_bias = Linear::from_parts_as(w.clone(), None, DenseDtype::Bf16).unwrap();
+        let exact = Linear::from_parts(w, None).forward(&x).unwrap();
+        let off = (no_bias.forward(&x).unwrap() - exact)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(off > 1e-3, "{off}");
+        // The packed weight reads back as bf16 values.
+        let back = bf.weight().unwrap();
+        let rounded = bf16_round(&back);
+        assert_eq!(
+            back.to_vec2::<f32>().unwrap(),
+            rounded.to_vec2::<f32>().unwrap()
+        );
+    }
+
+    #[test]
+    fn bf16_layer_refuses_trainable_weights() {
+        let v = Var::randn(0f32, 1.0, (3, 4), &Device::Cpu).unwrap();
+        let err = Linear::from_parts_as(v.as_tensor().clone(), None, DenseDtype::Bf16)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("no backward pass"), "{err}");
+    }
+}

@@ -44,8 +44,8 @@ impl Bf16Backend {
         match self {
             Bf16Backend::Amx => "AMX bf16 tiles (weights packed in bf16)",
             Bf16Backend::WidenF32 => {
-                "no AMX: bf16-rounded weights widened to f32 at load, f32 matmul (no RAM saved, \
-                 no speed-up)"
+                "no AMX: dense weights rounded to bf16 and widened back to f32 at load (their RAM \
+                 is not saved), f32 matmul (no speed-up)"
             }
         }
     }
