@@ -72,6 +72,44 @@ fn both_heads_answer_with_the_robot_shape() {
     assert_eq!(e.infer_batch(vec![r]).pop().unwrap().unwrap().head, "cimle");
 }
 
+/// `--dtype` reaches the model through the engine: the metadata says which, and bf16 answers
+/// with finite actions that are not the f32 ones (its rounding really runs), alone or batched.
+#[test]
+fn the_dtype_is_chosen_at_load_and_reported() {
+    let (dir, f32_engine) = engine();
+    assert_eq!(f32_engine.metadata().dtype, "f32");
+    assert_eq!(f32_engine.precision().dense, DenseDtype::F32);
+    let bf16 = Engine::load(
+        dir.path(),
+        EngineOptions {
+            dtype: Some(DenseDtype::Bf16),
+            force_cpu: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(bf16.metadata().dtype, "bf16");
+    assert_eq!(bf16.backbone().dense_dtype(), DenseDtype::Bf16);
+    for head in ["cimle", "flow"] {
+        let o = obs(&bf16, 2);
+        let a = run1(&bf16, &o, &params(head, 7));
+        assert!(a.iter().all(|x| x.is_finite()), "{head}");
+        assert_ne!(a, run1(&f32_engine, &o, &params(head, 7)), "{head}");
+        // Batched with another request, the same actions.
+        let reqs = vec![
+            bf16.prepare(&o, &params(head, 7)).unwrap(),
+            bf16.prepare(&obs(&bf16, 3), &params(head, 8)).unwrap(),
+        ];
+        let batched = bf16.infer_batch(reqs).remove(0).unwrap().actions;
+        let d = a
+            .iter()
+            .zip(&batched)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(d <= 1e-5, "{head}: batched bf16 differs by {d}");
+    }
+}
+
 #[test]
 fn seeds_reproduce_and_batching_changes_nothing() {
     let (_d, e) = engine();
