@@ -66,7 +66,7 @@ impl Precision {
     /// it was chosen.
     pub fn describe(&self) -> String {
         let how = match (self.device.is_cpu(), self.dense) {
-            (false, _) => format!("{:?} on the GPU throughout", self.dtype).to_lowercase(),
+            (false, _) => format!("{} on the GPU throughout", self.dtype.as_str()),
             (true, DenseDtype::F32) => "f32 throughout".to_string(),
             (true, DenseDtype::Bf16) => format!(
                 "bf16 dense layers, f32 norms, softmax, attention and action projections; {}",
