@@ -7,7 +7,7 @@
 //!
 //! Each compute dtype asked for (`--dtype f32,bf16`) gets its own report, with the achieved
 //! GFLOP/s of each part against a matmul probe of that dtype's own kernel; two dtypes are also
-//! timed against each other, alternating ([`super::dtype_pair`]).
+//! timed against each other, alternating (`bench::dtype_pair`).
 
 use std::path::Path;
 use std::time::Instant;
