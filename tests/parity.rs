@@ -285,7 +285,8 @@ const BF16_U: f32 = 1.0 / 256.0;
 /// pi05-tiny has 2 SigLIP layers, 2 VLM layers and 2 expert layers, so image embeddings 9, the
 /// prefix output 9 + 8 = 17, a velocity 17 + 8 = 25 (the expert attends to the VLM's K/V). A flow
 /// sample is the noise minus sum_k |dt| v_k with sum |dt| = 1, so it carries a velocity's bound
-/// (with the velocities' scale), and so does the one-step head (v(z, 1) read directly). The bound is `depth x u x scale`.
+/// (with the velocities' scale), and so does the one-step head (v(z, 1) read directly). The
+/// bound is `depth x u x scale`.
 ///
 /// Measured on this fixture (2026-12-18, an AMD EPYC without AMX, so the widened fallback, whose
 /// numbers are the AMX kernel's up to f32 summation order), max abs error and in brackets
