@@ -87,8 +87,8 @@ pub enum Command {
         #[arg(long, default_value_t = 40)]
         tokens: usize,
         /// Compute dtypes to measure, e.g. `f32,bf16`: each gets its own report, and with two
-        /// the pair is also timed alternately and their ratio printed [default: the machine's
-        /// default, as `serve`].
+        /// the pair is also timed alternately and their ratio printed (two dtypes build the model
+        /// twice: twice the memory) [default: the machine's default, as `serve`].
         #[arg(long, value_delimiter = ',')]
         dtype: Vec<imle_vla::model::DenseDtype>,
     },
