@@ -48,6 +48,7 @@ async fn load_engine(dir: PathBuf, opts: EngineOptions) -> anyhow::Result<Arc<En
     .await??;
     tracing::info!(
         model = %engine.metadata().model_id,
+        dtype = %engine.precision().name(),
         seconds = t0.elapsed().as_secs_f64(),
         "checkpoint loaded"
     );
@@ -325,6 +326,7 @@ fn main() -> anyhow::Result<()> {
                 warmup,
                 cameras,
                 tokens,
+                dtype,
             } => imle_vla::bench::run(
                 &config,
                 &imle_vla::bench::BenchOptions {
@@ -333,6 +335,7 @@ fn main() -> anyhow::Result<()> {
                     warmup,
                     cameras,
                     tokens,
+                    dtypes: dtype,
                 },
             ),
             Command::BenchVision {

@@ -3,6 +3,7 @@
 //! server alone, our vision tower against candle-transformers' (`bench-vision`), and the one
 //! percentile rule they all report with.
 
+mod dtype_pair;
 pub mod engine;
 pub mod fixed_cost;
 pub mod loadgen;

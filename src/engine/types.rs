@@ -161,6 +161,6 @@ pub struct ModelMetadata {
     pub weights: String,
     /// Where the model runs: `cpu` or `cuda:N` (empty: not told, e.g. a stand-in model).
     pub device: String,
-    /// The dtype of the model's weights and activations: `f32` or `bf16` (empty: not told).
+    /// The compute dtype, `f32` or `bf16` (`--dtype`, or the machine's default; empty: not told).
     pub dtype: String,
 }
