@@ -33,12 +33,17 @@ use crate::model::{
 /// 645 ms: docs/bench-results-fused.txt), so the engine runs one pass unless told otherwise.
 pub const COMPARED_PREFIX_GROUP_TOKENS: usize = 1024;
 
+/// What `imle-vla bench` runs (its flags, less the model and dtypes).
 pub struct BenchOptions {
+    /// Batch sizes, one set of figures each.
     pub batches: Vec<usize>,
+    /// Timed passes per figure (the median is reported).
     pub iters: usize,
+    /// Untimed passes before them.
     pub warmup: usize,
-    /// Present cameras per observation and valid prompt tokens (small-droid: 2 and 40).
+    /// Present cameras per observation (small-droid: 2).
     pub cameras: usize,
+    /// Valid prompt tokens per observation (small-droid: 40).
     pub tokens: usize,
     /// Compute dtypes, one report each (at most two); empty: the machine's default.
     pub dtypes: Vec<DenseDtype>,

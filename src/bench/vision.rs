@@ -14,6 +14,7 @@ use candle_transformers::models::siglip;
 
 use super::stats::median_p99;
 use crate::engine::demo::random_weights;
+use crate::model::dtype::DenseDtype;
 use crate::model::names::PALIGEMMA;
 use crate::model::{Pi05Config, SiglipConfig, SiglipVision};
 
@@ -58,7 +59,8 @@ pub fn library_config(cfg: &SiglipConfig) -> siglip::VisionConfig {
 /// lies under it at [`PALIGEMMA`]).
 pub fn build_both(cfg: &Pi05Config, vb: VarBuilder) -> Result<(SiglipVision, siglip::VisionModel)> {
     let pg = vb.pp(PALIGEMMA);
-    let ours = SiglipVision::new(&cfg.vision, cfg.vlm.width, pg.clone())?;
+    // f32 dense layers: the library has no bf16 product path to compare against.
+    let ours = SiglipVision::new(&cfg.vision, cfg.vlm.width, DenseDtype::F32, pg.clone())?;
     let library = siglip::VisionModel::new(
         &library_config(&cfg.vision),
         false,

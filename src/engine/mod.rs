@@ -85,6 +85,7 @@ pub struct PreparedRequest {
 }
 
 impl PreparedRequest {
+    /// Index of the resolved head in the engine's head list.
     pub fn head_index(&self) -> usize {
         self.head
     }
@@ -112,8 +113,11 @@ pub struct Engine {
 /// The model a detected checkpoint describes: its sizes, the backbone and the heads, in the
 /// order cimle, flow (those present).
 pub struct LoadedModel {
+    /// The architecture's sizes.
     pub cfg: Pi05Config,
+    /// The frozen VLM (vision tower and language model).
     pub backbone: Pi05Backbone,
+    /// The action heads, cimle first, then flow (those present).
     pub heads: Vec<Box<dyn ActionHead>>,
 }
 
@@ -391,6 +395,7 @@ impl Engine {
         })
     }
 
+    /// What the engine serves (heads, cameras, shapes, device, dtype).
     pub fn metadata(&self) -> &ModelMetadata {
         &self.metadata
     }
@@ -400,14 +405,17 @@ impl Engine {
         &self.precision
     }
 
+    /// The architecture's sizes.
     pub fn config(&self) -> &Pi05Config {
         &self.cfg
     }
 
+    /// The robot preset requests are read with (cameras, state layout).
     pub fn robot(&self) -> &RobotPreset {
         &self.robot
     }
 
+    /// The shared backbone.
     pub fn backbone(&self) -> &Pi05Backbone {
         &self.backbone
     }

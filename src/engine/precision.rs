@@ -10,6 +10,7 @@ use crate::model::DenseDtype;
 /// How a model computes.
 #[derive(Clone, Debug)]
 pub struct Precision {
+    /// Where the model runs.
     pub device: Device,
     /// The dtype of the activations and of every tensor outside the dense layers' weights.
     pub dtype: DType,

@@ -24,25 +24,43 @@ use super::layers::{AdaRmsNorm, GatedMlp, Linear, Modulation, RmsNorm};
 
 /// Queries `[B, Hq, T, hd]` and keys/values `[B, Hkv, T, hd]` of one layer, RoPE applied.
 pub struct Qkv {
+    /// Queries `[B, Hq, T, hd]`.
     pub q: Tensor,
+    /// Keys `[B, Hkv, T, hd]`.
     pub k: Tensor,
+    /// Values `[B, Hkv, T, hd]`.
     pub v: Tensor,
 }
 
 /// A layer's two norms, plain (VLM) or adaptive (action expert).
 #[derive(Clone)]
 pub enum LayerNorms {
-    Plain { input: RmsNorm, post: RmsNorm },
-    Adaptive { input: AdaRmsNorm, post: AdaRmsNorm },
+    /// Gemma's RMSNorm with a `1 + w` weight (the VLM).
+    Plain {
+        /// Before attention.
+        input: RmsNorm,
+        /// Before the MLP.
+        post: RmsNorm,
+    },
+    /// adaRMS conditioned on the flow time (the pi0.5 action expert).
+    Adaptive {
+        /// Before attention.
+        input: AdaRmsNorm,
+        /// Before the MLP.
+        post: AdaRmsNorm,
+    },
 }
 
 /// The adaRMS modulations of one expert layer for one time value.
 #[derive(Clone, Debug)]
 pub struct LayerModulation {
+    /// For the norm before attention (and its gated residual).
     pub input: Modulation,
+    /// For the norm before the MLP (and its gated residual).
     pub post: Modulation,
 }
 
+/// One Gemma decoder layer: q/k/v/o projections, two norms, the gated GELU MLP.
 #[derive(Clone)]
 pub struct GemmaLayer {
     q: Linear,

@@ -101,6 +101,7 @@ impl Linear {
         }
     }
 
+    /// Output features.
     pub fn out_dim(&self) -> usize {
         match &self.weight {
             Weight::Tensor(w) => w.dim(0).unwrap_or(0),
@@ -144,6 +145,7 @@ pub struct RmsNorm {
 }
 
 impl RmsNorm {
+    /// Gemma's RMSNorm over `dim` features, its `weight` read from `vb` (applied as `1 + w`).
     pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
         let w = vb.get(dim, "weight")?;
         let scale = (w.to_dtype(DType::F32)? + 1.0)?.to_dtype(w.dtype())?;
@@ -166,12 +168,16 @@ impl Module for RmsNorm {
 /// with `gate` used by the residual that follows. Shapes broadcast against `[rows, T, width]`.
 #[derive(Clone, Debug)]
 pub struct Modulation {
+    /// `1 + scale`, multiplied into the normalised input.
     pub one_plus_scale: Tensor,
+    /// Added after the scale.
     pub shift: Tensor,
+    /// Multiplies the sub-layer's output in the residual that follows.
     pub gate: Tensor,
 }
 
 impl Modulation {
+    /// `normalize(x) * (1 + scale) + shift`.
     pub fn apply(&self, x: &Tensor, eps: f64) -> Result<Tensor> {
         rms_normalize(x, eps)?
             .broadcast_mul(&self.one_plus_scale)?
@@ -193,6 +199,7 @@ pub struct AdaRmsNorm {
 }
 
 impl AdaRmsNorm {
+    /// adaRMS over `width` features conditioned on a `cond_dim` time embedding (`vb.pp("dense")`).
     pub fn new(width: usize, cond_dim: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             dense: Linear::new(cond_dim, 3 * width, true, vb.pp("dense"))?,

@@ -40,6 +40,7 @@ pub struct PackedPrefix {
 }
 
 impl PackedPrefix {
+    /// The packed tensors as the backbone's borrowed input.
     pub fn inputs(&self) -> PrefixInputs<'_> {
         PrefixInputs {
             images: self.images.as_ref(),
@@ -94,7 +95,9 @@ impl PrefixInputs<'_> {
     }
 }
 
+/// What one backbone pass leaves for the heads.
 pub struct PrefixOutput {
+    /// The prefix's per-layer keys and values, read by every head pass.
     pub cache: PrefixCache,
     /// The VLM's final-norm output `[B, P, W]` over the packed prefix, when asked for.
     pub hidden: Option<Tensor>,
@@ -167,10 +170,12 @@ impl Pi05Backbone {
         })
     }
 
+    /// The sizes it was built with.
     pub fn config(&self) -> &Pi05Config {
         &self.cfg
     }
 
+    /// The device its weights live on.
     pub fn device(&self) -> &Device {
         &self.device
     }
@@ -185,6 +190,7 @@ impl Pi05Backbone {
         self.dense
     }
 
+    /// The RoPE tables of the VLM (the expert continues the prefix's positions with them).
     pub fn rope(&self) -> &RotaryTable {
         &self.rope
     }
@@ -361,6 +367,7 @@ pub struct SuffixContext {
 }
 
 impl SuffixContext {
+    /// Suffix rows: observations times rows per observation (candidates or flow samples).
     pub fn rows(&self) -> usize {
         self.cache.batch_size() * self.rows_per_obs
     }
@@ -423,6 +430,7 @@ impl ActionExpert {
         })
     }
 
+    /// The sizes it was built with.
     pub fn config(&self) -> &Pi05Config {
         &self.cfg
     }
@@ -541,6 +549,7 @@ pub struct JointInputs<'a> {
     pub image_masks: &'a [Vec<bool>],
     /// `[B][L]` token ids and validity.
     pub tokens: &'a [Vec<u32>],
+    /// `[B][L]` which token positions are real (the rest is padding).
     pub token_masks: &'a [Vec<bool>],
 }
 
