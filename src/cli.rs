@@ -74,16 +74,12 @@ pub enum Command {
     },
     /// Benchmark backbone, flow-10 and cIMLE on one model (a preset name or a checkpoint dir).
     Bench {
-        #[arg(long, default_value = "small-droid")]
-        config: String,
-        #[arg(long, value_delimiter = ',', default_value = "1,8")]
-        batch: Vec<usize>,
-        #[arg(long, default_value_t = 10)]
-        iters: usize,
-        #[arg(long, default_value_t = 2)]
-        warmup: usize,
+        #[command(flatten)]
+        run: BenchRun,
+        /// Present cameras per observation.
         #[arg(long, default_value_t = 2)]
         cameras: usize,
+        /// Valid prompt tokens per observation.
         #[arg(long, default_value_t = 40)]
         tokens: usize,
         /// Compute dtypes to measure, e.g. `f32,bf16`: each gets its own report, and with two
@@ -94,15 +90,27 @@ pub enum Command {
     },
     /// Our SigLIP vision tower against candle-transformers' on the same weights, alternating.
     BenchVision {
-        #[arg(long, default_value = "small-droid")]
-        config: String,
-        #[arg(long, value_delimiter = ',', default_value = "1,8")]
-        batch: Vec<usize>,
-        #[arg(long, default_value_t = 10)]
-        iters: usize,
-        #[arg(long, default_value_t = 2)]
-        warmup: usize,
+        #[command(flatten)]
+        run: BenchRun,
     },
+}
+
+/// What every engine-level benchmark takes: the model, batch sizes and how many passes.
+#[derive(Debug, Args)]
+pub struct BenchRun {
+    /// A preset (`tiny`, `small-droid`, `pi05`, `pi05_droid`, `pi05_libero`); `bench` also takes
+    /// `demo` or a checkpoint folder.
+    #[arg(long, default_value = "small-droid")]
+    pub config: String,
+    /// Batch sizes, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,8")]
+    pub batch: Vec<usize>,
+    /// Timed passes per figure (the median is reported).
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    /// Untimed passes first.
+    #[arg(long, default_value_t = 2)]
+    pub warmup: usize,
 }
 
 /// What a checkpoint folder cannot tell by itself (`inspect` takes the same as `serve`).

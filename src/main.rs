@@ -252,13 +252,20 @@ fn drop_empty_env() {
 /// each forward pass of a small model page-faults in fresh zeroed pages for every activation;
 /// on the `tiny` model that was a third of a batch's time. The cost is that up to 512 MiB of
 /// freed memory stays mapped.
+///
+/// Arenas are capped at two per core (glibc's default is eight): each request is prepared on a
+/// blocking thread, and with 32 robots every one of up to 16 arenas kept its own high-water mark
+/// resident, so RSS crept up for minutes while the live heap stayed flat (docs/soak.md, fourth
+/// run: +7.1% over 75 s with the default, +2.4% with four arenas, at no loss of throughput).
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn keep_freed_memory() {
+    let arenas = std::thread::available_parallelism().map_or(2, |n| n.get()) * 2;
     // SAFETY: mallopt only sets allocator parameters; called before any other thread exists.
     unsafe {
         libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
         libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
         libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+        libc::mallopt(libc::M_ARENA_MAX, arenas.min(i32::MAX as usize) as i32);
     }
 }
 
@@ -320,30 +327,24 @@ fn main() -> anyhow::Result<()> {
             }
             Command::ExportDefault { dir } => imle_vla::engine::builtin::write_builtin_model(&dir),
             Command::Bench {
-                config,
-                batch,
-                iters,
-                warmup,
+                run,
                 cameras,
                 tokens,
                 dtype,
             } => imle_vla::bench::run(
-                &config,
+                &run.config,
                 &imle_vla::bench::BenchOptions {
-                    batches: batch,
-                    iters,
-                    warmup,
+                    batches: run.batch,
+                    iters: run.iters,
+                    warmup: run.warmup,
                     cameras,
                     tokens,
                     dtypes: dtype,
                 },
             ),
-            Command::BenchVision {
-                config,
-                batch,
-                iters,
-                warmup,
-            } => imle_vla::bench::vision::run(&config, &batch, iters, warmup),
+            Command::BenchVision { run } => {
+                imle_vla::bench::vision::run(&run.config, &run.batch, run.iters, run.warmup)
+            }
         }
     })
 }

@@ -6,8 +6,9 @@
 //! resident for good, so the spike's owner calls [`release_free_memory`] once it is over.
 //!
 //! Not done periodically: a `malloc_trim(0)` every 30 s did not change the soak's RSS growth
-//! (docs/soak.md, third run: +14.5% with it on a loaded machine, +11.7% without), so the growth
-//! is not free pages the allocator keeps.
+//! (docs/soak.md, third run: +14.5% with it on a loaded machine, +11.7% without). The growth was
+//! the number of arenas (one high-water mark each, the live heap flat), which the binary caps at
+//! two per core (docs/soak.md, fourth run).
 
 /// Hands free heap pages back to the kernel (glibc); elsewhere the allocator does its own.
 pub fn release_free_memory() {

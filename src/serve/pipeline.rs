@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::watch;
 use tonic::Code;
 
 use super::auth::Auth;
@@ -33,8 +33,6 @@ pub struct AppState<M: PolicyModel> {
     pub auth: Auth,
     /// Pixels of encoded images being decoded, over all requests.
     pub decode: DecodeBudget,
-    /// Requests being prepared (decoded, resized, tokenised) at once, one per core.
-    prepare_slots: Arc<Semaphore>,
     ready: AtomicBool,
     draining: AtomicBool,
     /// Flips to true when streams must stop taking requests (after in-flight ones are answered).
@@ -58,7 +56,6 @@ impl<M: PolicyModel> AppState<M> {
             batcher,
             metrics,
             decode: DecodeBudget::new(limits.max_decode_pixels),
-            prepare_slots: Arc::new(Semaphore::new(prepare_concurrency())),
             limits,
             auth,
             ready: AtomicBool::new(false),
@@ -417,17 +414,11 @@ async fn run<M: PolicyModel>(
     let model = state.model.clone();
     let pixels = decode_budget::encoded_pixels(v.obs.images.values());
     let decoding = state.decode.acquire(pixels).await;
-    let slot = state
-        .prepare_slots
-        .acquire()
-        .await
-        .map_err(|_| ServeError::unavailable("server is shutting down"))?;
     // Decoding and resizing are CPU work: keep them off the async workers.
     // `prepare` is the model-level check: once it accepts, `head` names a head it resolved.
     let prepared = tokio::task::spawn_blocking(move || model.prepare(&v.obs, &v.params))
         .await
         .map_err(|_| ServeError::internal("request preparation failed"))??;
-    drop(slot);
     drop(decoding);
     let model_id = &state.model.metadata().model_id;
     if deadline.is_some_and(|d| d <= Instant::now()) {
@@ -464,14 +455,6 @@ async fn run<M: PolicyModel>(
     timings.backbone_s = r.backbone_s;
     timings.head_s = r.head_s;
     Ok(r)
-}
-
-/// How many requests are prepared at once: one per core. Preparation is CPU work, so more at
-/// once only interleaves them (each finishes later), and each concurrent preparation is one more
-/// blocking thread with its own allocator arena whose high-water mark stays resident: with one
-/// per robot (32 in the soak) RSS crept up for minutes (docs/soak.md).
-fn prepare_concurrency() -> usize {
-    std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
 /// Parses gRPC's `grpc-timeout` header value (e.g. `150m`, `2S`) into a duration.
