@@ -37,7 +37,9 @@ pub enum LogFormat {
 pub enum Command {
     /// Serve a checkpoint over gRPC, HTTP and the openpi websocket.
     Serve(ServeArgs),
-    /// Load benchmark: 1/4/8/16 robots over loopback gRPC, batching on and off.
+    /// Load benchmark: 1/4/8/16 robots over loopback gRPC, batching on and off; per robot count
+    /// the served Hz over the engine's own at that batch size, the model's busy fraction and
+    /// where the CPU went.
     BenchServe(BenchServeArgs),
     /// Soak a running server: N streams for a while, its RSS sampled; fails on any error or on
     /// RSS growth past the bound after warm-up (scripts/soak.sh starts the server and runs this).

@@ -129,7 +129,8 @@ async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
     if let Some(ms) = args.fake_batch_ms {
         let cost = Duration::from_secs_f64(ms / 1e3);
         let model = Arc::new(FixedCostModel::new(cost));
-        return bench::serve::suite(model, &suite_options(&args)).await;
+        bench::serve::suite(model, &suite_options(&args)).await?;
+        return Ok(());
     }
     let path = PathBuf::from(&args.model);
     let mut _cleanup = None;
@@ -152,7 +153,8 @@ async fn bench_serve_cmd(args: BenchServeArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let engine = load_engine(dir, opts).await?;
-    bench::serve::suite(engine, &suite_options(&args)).await
+    bench::serve::suite(engine, &suite_options(&args)).await?;
+    Ok(())
 }
 
 async fn soak_cmd(args: SoakArgs) -> anyhow::Result<()> {
@@ -281,6 +283,11 @@ fn main() -> anyhow::Result<()> {
     keep_freed_memory();
     pin_thread_count();
     drop_empty_env();
+    // Named compute threads: `bench-serve` tells their CPU time from the server's, and `top -H`
+    // shows which threads are the model's. Their threads start here, after the environment is
+    // settled; nothing has used rayon yet, so this fails only if a library started the pool
+    // before main, and then the threads keep rayon's names.
+    let _ = bench::cpu_split::name_compute_threads();
     let cli = Cli::parse();
     init_logs(cli.log_format);
     // Training is plain blocking work: no async runtime around it.

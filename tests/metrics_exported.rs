@@ -1,9 +1,9 @@
 //! What operators scrape: a server (stand-in model, `--record` on) after real requests exports
-//! exactly the metrics `deploy/metrics.txt` lists (the list the dashboard check reads), with
-//! values that follow from the requests: queue time counted once per request run, a deadline miss
-//! per request whose deadline passed (at the stage it passed), a request whose body did not
-//! decode under `head="unresolved"`, the process and heap figures, build and model info, load
-//! and warm-up times.
+//! exactly the metrics `deploy/metrics.txt` lists (the list the dashboard check reads), with values
+//! that follow from the requests: queue time counted once per request run, model busy time of at
+//! least every batch's cost, a deadline miss per request whose deadline passed (at the stage it
+//! passed), a request whose body did not decode under `head="unresolved"`, the process and heap
+//! figures, build and model info, load and warm-up times.
 
 mod common_serve;
 
@@ -172,6 +172,16 @@ async fn every_listed_metric_is_exported_with_values_that_follow_from_the_reques
     )
     .unwrap();
     assert!(waited < 1.0, "queue time sum {waited}");
+
+    // Time inside the model: every batch run slept BATCH_COST in the stand-in (a lower bound:
+    // a loaded machine oversleeps).
+    let ran = model.batch_sizes().len();
+    assert!(ran >= 3, "{:?}", model.batch_sizes());
+    let busy = sample(&text, m::MODEL_BUSY_SECONDS_TOTAL, "").expect("busy counter");
+    assert!(
+        busy >= ran as f64 * BATCH_COST.as_secs_f64(),
+        "{busy} s busy for {ran} batches of {BATCH_COST:?}"
+    );
 
     // Deadline misses, at the stage each passed.
     use m::DeadlineStage::{Late, Preprocess, Queue};

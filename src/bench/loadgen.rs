@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use tokio_stream::wrappers::ReceiverStream;
 
+use super::cpu_split::process_cpu_s;
 pub use super::stats::percentile;
 use crate::serve::pb::policy_service_client::PolicyServiceClient;
 use crate::serve::{pb, start, BatcherConfig, PolicyModel, ServeConfig};
@@ -58,25 +59,12 @@ pub struct LoadReport {
     pub cores_busy: f64,
 }
 
-/// CPU time this process has used so far (user + system, all threads), seconds.
-#[cfg(unix)]
-fn process_cpu_s() -> f64 {
-    // SAFETY: getrusage only writes the struct it is given.
-    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
-    if unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) } != 0 {
-        return f64::NAN;
-    }
-    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    tv(u.ru_utime) + tv(u.ru_stime)
-}
+/// When the measured window ends, the process CPU time when it began, and the caller's own
+/// sample taken then (see [`drive_probed`]).
+type Window<S> = Arc<tokio::sync::OnceCell<(Instant, f64, S)>>;
 
-#[cfg(not(unix))]
-fn process_cpu_s() -> f64 {
-    f64::NAN
-}
-
-/// When the measured window ends, and the process CPU time when it began.
-type Window = Arc<tokio::sync::OnceCell<(Instant, f64)>>;
+/// What the caller samples at the start and at the end of the measured window.
+pub type Probe<S> = Arc<dyn Fn() -> S + Send + Sync>;
 
 /// Writes a checkpoint of a size preset (`tiny`, `small-droid`, ...) with deterministic random
 /// weights, the demo tokenizer and norm stats: for measuring speed, which does not depend on
@@ -137,12 +125,13 @@ struct RobotStats {
     errors: usize,
 }
 
-async fn robot(
+async fn robot<S: Clone + Send + Sync + 'static>(
     addr: SocketAddr,
     cfg: LoadConfig,
     template: pb::InferRequest,
     id: usize,
-    until: Window,
+    until: Window<S>,
+    probe: Probe<S>,
 ) -> anyhow::Result<RobotStats> {
     let mut client = PolicyServiceClient::connect(format!("http://{addr}"))
         .await
@@ -162,9 +151,13 @@ async fn robot(
     loop {
         let measuring = k as usize >= cfg.warmup_requests;
         if measuring {
-            let (end, _) = *until
-                .get_or_init(|| async { (Instant::now() + cfg.duration, process_cpu_s()) })
+            let (end, _, _) = until
+                .get_or_init(|| async {
+                    let cpu = process_cpu_s();
+                    (Instant::now() + cfg.duration, cpu, probe())
+                })
                 .await;
+            let end = *end;
             if Instant::now() >= end {
                 break;
             }
@@ -198,6 +191,18 @@ async fn robot(
 
 /// Drives a running server.
 pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadReport> {
+    let (report, _) = drive_probed::<()>(addr, cfg, Arc::new(|| ())).await?;
+    Ok(report)
+}
+
+/// Drives a running server as [`drive`] does, and calls `probe` when the measured window starts
+/// and once more when the last robot has stopped: returns the report and the two samples
+/// (`None` when no robot got past its warm-up).
+pub async fn drive_probed<S: Clone + Send + Sync + 'static>(
+    addr: SocketAddr,
+    cfg: LoadConfig,
+    probe: Probe<S>,
+) -> anyhow::Result<(LoadReport, Option<(S, S)>)> {
     let mut client = PolicyServiceClient::connect(format!("http://{addr}"))
         .await
         .context("connecting")?;
@@ -210,7 +215,16 @@ pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadRepo
     let until = Arc::new(tokio::sync::OnceCell::new());
     let t0 = Instant::now();
     let tasks: Vec<_> = (0..cfg.robots)
-        .map(|i| tokio::spawn(robot(addr, cfg.clone(), template.clone(), i, until.clone())))
+        .map(|i| {
+            tokio::spawn(robot(
+                addr,
+                cfg.clone(),
+                template.clone(),
+                i,
+                until.clone(),
+                probe.clone(),
+            ))
+        })
         .collect();
     let mut all = vec![];
     let (mut inv_batch, mut model_ms, mut server_ms, mut errors) = (0.0, 0.0, 0.0, 0);
@@ -224,13 +238,15 @@ pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadRepo
     }
     let (start, cpu_start) = until
         .get()
-        .map(|&(end, cpu)| (end - cfg.duration, cpu))
+        .map(|&(end, cpu, _)| (end - cfg.duration, cpu))
         .unwrap_or((t0, f64::NAN));
     let elapsed = start.elapsed();
     let cores_busy = (process_cpu_s() - cpu_start) / elapsed.as_secs_f64();
+    let end_sample = probe();
+    let samples = until.get().map(|(_, _, s)| (s.clone(), end_sample));
     all.sort_by(f64::total_cmp);
     let n = all.len();
-    Ok(LoadReport {
+    let report = LoadReport {
         robots: cfg.robots,
         requests: n,
         errors,
@@ -246,7 +262,8 @@ pub async fn drive(addr: SocketAddr, cfg: LoadConfig) -> anyhow::Result<LoadRepo
         model_ms: model_ms / n.max(1) as f64,
         server_ms: server_ms / n.max(1) as f64,
         cores_busy,
-    })
+    };
+    Ok((report, samples))
 }
 
 /// Resident set size of process `pid` in bytes, from `/proc` (Linux); `None` elsewhere.
@@ -425,6 +442,72 @@ pub fn engine_alone_p50_ms<M: PolicyModel>(
     }
     times.sort_by(f64::total_cmp);
     Ok(percentile(&times, 0.5))
+}
+
+/// The engine alone at one batch size (see [`engine_batch`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EngineBatch {
+    /// Requests per `infer_batch`.
+    pub batch: usize,
+    /// Timed batches.
+    pub batches: usize,
+    /// Median time of one `infer_batch`, ms.
+    pub median_ms: f64,
+    /// Requests per second at that median: `batch / median`.
+    pub hz: f64,
+}
+
+/// The engine's own throughput at batch `n`, without any server: `n` benchmark requests (head
+/// `head`) prepared, then run as one `infer_batch`, repeated until `min_time` of batches and at
+/// least 3 have been timed (after one untimed). Only `infer_batch` is timed, as `imle-vla bench`
+/// times the model: serving prepares requests on other threads while the model runs.
+pub fn engine_batch<M: PolicyModel>(
+    model: &M,
+    head: &str,
+    n: usize,
+    min_time: Duration,
+) -> anyhow::Result<EngineBatch> {
+    let n = n.max(1);
+    let meta = metadata_pb(model.metadata());
+    let mut req = template_request(&meta);
+    req.head = head.to_string();
+    let mut times = Vec::new();
+    let mut spent = Duration::ZERO;
+    let mut k = 0u64;
+    while times.len() < 3 || spent < min_time {
+        let mut prepared = Vec::with_capacity(n);
+        for _ in 0..n {
+            let mut r = req.clone();
+            r.noise = Some(pb::infer_request::Noise::Seed(k));
+            k += 1;
+            let v = crate::serve::validate::request(
+                r,
+                model.metadata(),
+                &Default::default(),
+                Instant::now(),
+            )?;
+            prepared.push(model.prepare(&v.obs, &v.params)?);
+        }
+        let t0 = Instant::now();
+        let out = model.infer_batch(prepared);
+        let took = t0.elapsed();
+        anyhow::ensure!(out.len() == n, "{} results for a batch of {n}", out.len());
+        for r in out {
+            r?;
+        }
+        // The first batch is not timed (first-touch of buffers of a new size).
+        if k > n as u64 {
+            times.push(took.as_secs_f64() * 1e3);
+            spent += took;
+        }
+    }
+    let median_ms = super::stats::median(&times);
+    Ok(EngineBatch {
+        batch: n,
+        batches: times.len(),
+        median_ms,
+        hz: n as f64 / (median_ms / 1e3),
+    })
 }
 
 /// The parts of the wire metadata the template needs.

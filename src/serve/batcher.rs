@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::oneshot;
 use tonic::Code;
 
+use super::busy::{self, ModelClock};
 use super::error::ServeError;
 use super::metrics::Metrics;
 use super::model::PolicyModel;
@@ -106,6 +107,8 @@ impl<P> State<P> {
 struct Shared<P> {
     state: Mutex<State<P>>,
     cv: Condvar,
+    /// Time inside `infer_batch` and the model threads' CPU time.
+    clock: ModelClock,
 }
 
 impl<P> Shared<P> {
@@ -145,6 +148,7 @@ impl<M: PolicyModel> Batcher<M> {
                 next_session: 0,
             }),
             cv: Condvar::new(),
+            clock: ModelClock::new(),
         });
         let mut workers = Vec::new();
         for i in 0..config.model_threads {
@@ -254,6 +258,19 @@ impl<M: PolicyModel> Batcher<M> {
         self.shared.lock().sessions.len()
     }
 
+    /// Wall time the model threads have spent inside `infer_batch` since the start, all threads
+    /// summed. Over a run's wall time: the share of it the model was working.
+    pub fn busy_time(&self) -> Duration {
+        self.shared.clock.busy_time()
+    }
+
+    /// CPU time the model threads themselves have used since the start (batch forming and
+    /// answering included; the compute pool the engine hands its matrix products to is not a
+    /// model thread), from the threads' own CPU clocks, counted after each batch.
+    pub fn model_thread_cpu_time(&self) -> Duration {
+        self.shared.clock.cpu_time()
+    }
+
     /// Requests waiting now.
     pub fn depth(&self) -> usize {
         self.shared.lock().jobs.len()
@@ -305,8 +322,15 @@ struct Worker<M: PolicyModel> {
 
 impl<M: PolicyModel> Worker<M> {
     fn run(self) {
+        // Only this thread can read its own CPU clock cheaply: it adds what it used after each
+        // batch, so the count is at most one batch behind.
+        let mut cpu_seen = busy::thread_cpu_time();
         while let Some(batch) = self.next_batch() {
             self.run_batch(batch);
+            if let (Some(before), Some(now)) = (cpu_seen, busy::thread_cpu_time()) {
+                self.shared.clock.add_cpu(now.saturating_sub(before));
+                cpu_seen = Some(now);
+            }
         }
     }
 
@@ -387,7 +411,12 @@ impl<M: PolicyModel> Worker<M> {
             prepared.push(job.prepared);
             waiting.push((job.head, job.enqueued, job.tx));
         }
+        let entered = Instant::now();
         let outcome = catch_unwind(AssertUnwindSafe(|| self.model.infer_batch(prepared)));
+        // Counted before anyone is answered: a client that has its answer sees the batch counted.
+        let busy = entered.elapsed();
+        self.shared.clock.add_busy(busy);
+        self.metrics.model_busy(busy);
         let results: Vec<Result<InferResult, ServeError>> = match outcome {
             Ok(r) if r.len() == n => r.into_iter().map(|r| r.map_err(ServeError::from)).collect(),
             Ok(r) => {
@@ -834,6 +863,49 @@ mod tests {
             after.blocking_recv().unwrap().result.unwrap().actions[0],
             14.0
         );
+    }
+
+    #[test]
+    fn busy_time_advances_by_the_models_own_time() {
+        use crate::serve::testing::{good_request, FakeModel};
+        let (batch, row) = (Duration::from_millis(40), Duration::from_millis(5));
+        let model = Arc::new(FakeModel::new().with_cost(batch, row));
+        let metrics = Arc::new(Metrics::new());
+        let b = Batcher::start(model.clone(), cfg(4, 0, 8), metrics.clone()).unwrap();
+        assert_eq!(b.busy_time(), Duration::ZERO);
+        for _ in 0..3 {
+            let v = crate::serve::validate::request(
+                good_request(),
+                model.metadata(),
+                &Default::default(),
+                Instant::now(),
+            )
+            .unwrap();
+            let p = model.prepare(&v.obs, &v.params).unwrap();
+            let done = b.submit(p, "cimle", None, None).unwrap().blocking_recv();
+            done.unwrap().result.unwrap();
+        }
+        // The stand-in sleeps its cost inside `infer_batch`: at least that much is counted by the
+        // time each answer is out (lower bounds only: a loaded machine oversleeps).
+        let slept: Duration = model
+            .batch_sizes()
+            .iter()
+            .map(|&n| batch + row * n as u32)
+            .sum();
+        assert_eq!(model.batch_sizes(), vec![1, 1, 1]);
+        assert!(b.busy_time() >= slept, "{:?} < {slept:?}", b.busy_time());
+        let exported = crate::serve::metrics::sample(
+            &metrics.render(),
+            crate::serve::metrics::MODEL_BUSY_SECONDS_TOTAL,
+            "",
+        )
+        .expect("the busy counter is exported");
+        assert!(exported >= slept.as_secs_f64(), "{exported} < {slept:?}");
+        // A sleeping model uses almost no CPU; the counter only has to exist and not run
+        // backwards.
+        let cpu = b.model_thread_cpu_time();
+        b.shutdown();
+        assert!(b.model_thread_cpu_time() >= cpu);
     }
 
     #[test]

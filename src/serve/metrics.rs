@@ -12,6 +12,7 @@
 //! named a head the model does not have (client text never becomes a label value).
 
 use std::collections::{HashMap, VecDeque};
+use std::fmt::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
@@ -50,6 +51,8 @@ pub const QUEUE_DEPTH: &str = "imle_vla_queue_depth";
 pub const OPEN_STREAMS: &str = "imle_vla_open_streams";
 /// Counter: Backbone passes run.
 pub const BATCHES_TOTAL: &str = "imle_vla_batches_total";
+/// Counter: Wall time the model threads spent inside the model (a batch's whole pass), seconds; its rate is the share of the time the model was working.
+pub const MODEL_BUSY_SECONDS_TOTAL: &str = "imle_vla_model_busy_seconds_total";
 /// Counter: Requests written to the recording (`--record`).
 pub const RECORD_FRAMES_TOTAL: &str = "imle_vla_record_frames_total";
 /// Counter: Answered requests not recorded, by reason (queue_full: the writer fell behind).
@@ -228,6 +231,8 @@ pub struct Metrics {
     /// Per (model, head).
     windows: Mutex<HashMap<(String, String), Window>>,
     finished: AtomicU64,
+    /// Nanoseconds inside the model; rendered as seconds (the exporter's counters are integers).
+    model_busy_ns: AtomicU64,
 }
 
 impl Default for Metrics {
@@ -260,6 +265,7 @@ impl Metrics {
             handle,
             windows: Mutex::new(HashMap::new()),
             finished: AtomicU64::new(0),
+            model_busy_ns: AtomicU64::new(0),
         };
         m.describe();
         m.gauge(BUILD_INFO, build_labels()).set(1.0);
@@ -500,6 +506,12 @@ impl Metrics {
         self.histogram(BACKBONE_DURATION, vec![]).record(backbone_s);
     }
 
+    /// The model threads spent `d` inside one batch's pass.
+    pub fn model_busy(&self, d: Duration) {
+        let ns = u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
+        self.model_busy_ns.fetch_add(ns, Ordering::Relaxed);
+    }
+
     /// One successful inference of `head` that produced `actions` action steps.
     pub fn inference_done(&self, model: &str, head: &str, head_s: f64, actions: u64) {
         let label = || model_head(model, head);
@@ -596,6 +608,17 @@ impl Metrics {
                 .set(aps);
         }
         let mut text = self.handle.render();
+        if !text.is_empty() && !text.ends_with('\n') {
+            text.push('\n');
+        }
+        let busy = self.model_busy_ns.load(Ordering::Relaxed) as f64 / 1e9;
+        // Writing to a String cannot fail.
+        let _ = writeln!(
+            text,
+            "# HELP {MODEL_BUSY_SECONDS_TOTAL} Wall time the model threads spent inside the \
+             model, seconds.\n# TYPE {MODEL_BUSY_SECONDS_TOTAL} counter\n\
+             {MODEL_BUSY_SECONDS_TOTAL} {busy}"
+        );
         process::render(&process::sample(), &mut text);
         text
     }
@@ -675,6 +698,8 @@ mod tests {
             Duration::from_millis(1),
         );
         m.batch_ran(3, 0.002);
+        m.model_busy(Duration::from_millis(1500));
+        m.model_busy(Duration::from_micros(250));
         m.inference_done("m", "flow", 0.001, 10);
         m.queue_wait("m", "flow", Duration::from_micros(300));
         m.deadline_missed("m", "flow", DeadlineStage::Queue);
@@ -704,6 +729,8 @@ mod tests {
             "{text}"
         );
         assert_eq!(sample(&text, BATCHES_TOTAL, ""), Some(1.0));
+        assert_eq!(sample(&text, MODEL_BUSY_SECONDS_TOTAL, ""), Some(1.50025));
+        assert!(text.contains("# TYPE imle_vla_model_busy_seconds_total counter\n"));
         assert_eq!(
             sample(&text, ACTIONS_TOTAL, "model=\"m\",head=\"flow\""),
             Some(10.0)

@@ -12,6 +12,7 @@
 
 pub mod auth;
 pub mod batcher;
+pub mod busy;
 pub mod conn;
 pub mod decode_budget;
 pub mod error;
