@@ -1,4 +1,15 @@
 //! The SigLIP vision tower (pre-norm ViT without pooling) and PaliGemma's projector.
+//!
+//! Why not candle-transformers' `siglip::VisionModel`: it reads the same checkpoint names and
+//! computes the same function (tests/vision_library.rs: both within 3.3e-7 of each other and of
+//! LeRobot's image embeddings on the `pi05-tiny` fixture), but it is slower on the CPU, because
+//! it materialises the attention logits and runs the convolution and GELU as generic ops where
+//! this tower uses the fused attention kernel, one matrix product for the patches and the fused
+//! GELU. Measured side by side, alternating, with `imle-vla bench-vision` (release build, f32, 2
+//! cores, 2026-12-18): the full pi0.5 tower (27 layers, width 1152) at batch 1 took 2.00 s here
+//! against 2.48 s (1.24x); small-droid's tower 12.4 against 23.1 ms at batch 1 (1.87x) and 105
+//! against 179 ms at batch 8 (1.70x). The library also has no bf16 product path of ours
+//! ([`DenseDtype`]) and its LayerNorm has no backward pass (training with the tower unfrozen).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{LayerNorm, LayerNormConfig, VarBuilder};
