@@ -380,12 +380,18 @@ mod tests {
             if cfg!(target_os = "linux") {
                 let c = run.cpu;
                 assert!(c.total > 0.0, "{c:?}");
-                assert!(c.loadgen > 0.0, "the robots' runtime used no CPU: {c:?}");
+                assert!(c.loadgen >= 0.0, "{c:?}");
                 assert!(c.model_thread >= 0.0 && c.compute_pool >= 0.0, "{c:?}");
                 let parts = c.loadgen + c.model() + c.server;
                 assert!((parts - c.total).abs() < 1e-9, "{c:?}");
             }
             assert!(format_run(run).contains("served_over_engine="));
+        }
+        // /proc counts CPU in 10 ms ticks, so one robot's half second can read as zero (it did
+        // on a loaded CI machine): the robots' CPU is checked over the whole suite.
+        if cfg!(target_os = "linux") {
+            let robots_cpu: f64 = r.runs.iter().map(|r| r.cpu.loadgen).sum();
+            assert!(robots_cpu > 0.0, "the robots' runtime used no CPU: {r:?}");
         }
         // Alternating: the second robot count had the engine timed first.
         assert_eq!(

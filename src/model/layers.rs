@@ -254,6 +254,7 @@ pub fn swish(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::test_support::max_abs;
     use candle_core::{Device, Var};
 
     fn bf16_round(t: &Tensor) -> Tensor {
@@ -279,31 +280,13 @@ mod tests {
             .unwrap();
         let got = bf.forward(&x).unwrap();
         assert_eq!(got.dims(), &[2, 5, 19]);
-        let d = (got - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs(&got, &want);
         // 37 products of bf16 values summed in f32: a few ulps of values of order 10.
         assert!(d < 1e-4, "{d}");
         // And it is not the unrounded product: the rounding happens.
         let no_bias = Linear::from_parts_as(w.clone(), None, DenseDtype::Bf16).unwrap();
         let exact = Linear::from_parts(w, None).forward(&x).unwrap();
-        let off = (no_bias.forward(&x).unwrap() - exact)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let off = max_abs(&no_bias.forward(&x).unwrap(), &exact);
         assert!(off > 1e-3, "{off}");
         // The packed weight reads back as bf16 values.
         let back = bf.weight().unwrap();
