@@ -138,22 +138,12 @@ fn check_file(model_file: &str, outputs_file: &str) {
     let hidden = prefix.hidden.as_ref().unwrap();
     let pad = out["prefix_pad_masks"].to_vec2::<u8>().unwrap();
     for b in 0..2 {
-        let valid: Vec<u32> = (0..pad[b].len())
-            .filter(|&i| pad[b][i] != 0)
-            .map(|i| i as u32)
-            .collect();
+        let (ours, reference) = valid_prefix_rows(hidden, &out["prefix_out"], &pad[b], b);
         assert_eq!(
-            valid.len(),
+            ours.dim(0).unwrap(),
             prefix.cache.valid_len[b],
             "valid prefix length of row {b}"
         );
-        let idx = Tensor::new(valid.as_slice(), &dev).unwrap();
-        let reference = out["prefix_out"]
-            .i(b)
-            .unwrap()
-            .index_select(&idx, 0)
-            .unwrap();
-        let ours = hidden.i(b).unwrap().narrow(0, 0, valid.len()).unwrap();
         let d = max_abs(&ours, &reference);
         assert!(d < TOL, "{model_file}: prefix_out row {b} differs by {d}");
         // Language embeddings (times sqrt(width)) sit after the 8 image positions.
@@ -252,6 +242,23 @@ fn parity_f32_openpi_names() {
 #[test]
 fn parity_bf16_lerobot_names() {
     check_file("model_lerobot_bf16.safetensors", "outputs_bf16.safetensors");
+}
+
+/// Row `b` of our packed prefix output and of LeRobot's padded `prefix_out`, each cut to the
+/// positions its pad mask marks valid (ours packs them first, LeRobot keeps them in place).
+fn valid_prefix_rows(
+    hidden: &Tensor,
+    reference: &Tensor,
+    pad: &[u8],
+    b: usize,
+) -> (Tensor, Tensor) {
+    let valid: Vec<u32> = (0..pad.len() as u32)
+        .filter(|&i| pad[i as usize] != 0)
+        .collect();
+    let idx = Tensor::new(valid.as_slice(), reference.device()).unwrap();
+    let reference = reference.i(b).unwrap().index_select(&idx, 0).unwrap();
+    let ours = hidden.i(b).unwrap().narrow(0, 0, valid.len()).unwrap();
+    (ours, reference)
 }
 
 /// Largest |value| of a tensor (the scale the bf16 bound is relative to).
@@ -355,16 +362,7 @@ fn parity_bf16_compute_path_within_the_rounding_bound() {
     let hidden = prefix.hidden.as_ref().unwrap();
     let pad = out["prefix_pad_masks"].to_vec2::<u8>().unwrap();
     for (b, row) in pad.iter().enumerate() {
-        let valid: Vec<u32> = (0..row.len() as u32)
-            .filter(|&i| row[i as usize] != 0)
-            .collect();
-        let idx = Tensor::new(valid.as_slice(), &dev).unwrap();
-        let reference = out["prefix_out"]
-            .i(b)
-            .unwrap()
-            .index_select(&idx, 0)
-            .unwrap();
-        let ours = hidden.i(b).unwrap().narrow(0, 0, valid.len()).unwrap();
+        let (ours, reference) = valid_prefix_rows(hidden, &out["prefix_out"], row, b);
         let scale = max_mag(&reference);
         check(
             format!("prefix_out row {b}"),
